@@ -1,0 +1,1 @@
+"""Autopilot side of navfilter (MAVLink). Never imports ``navfilter`` or ``sonar``."""
