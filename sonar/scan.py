@@ -106,6 +106,31 @@ class Scan:
         """Body bearing of every ping (rad), shape ``(n,)``."""
         return mount.bearing_rad(self.angle_grad)
 
+    def points_body_m(
+        self,
+        ping_index: NDArray[np.intp],
+        range_m: NDArray[np.float64],
+        mount: SonarMount,
+        deskew: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
+        """Body-frame x/y (m) of echoes at ``range_m`` in pings ``ping_index``; shape ``(N, 2)``.
+
+        ``deskew`` optionally gives, per ping, the vehicle pose at that ping's time relative to the
+        scan's reference pose, ``(dx_m, dy_m, dyaw_rad)`` in the reference body frame, shape
+        ``(n_pings, 3)``; the points are then expressed in the reference body frame::
+
+            p_ref = d_xy + R(dyaw) p_ping
+        """
+        bearings = self.bearings_rad(mount)[ping_index]
+        p = mount.points_body_m(bearings, range_m)
+        if deskew is None:
+            return p
+        d = np.asarray(deskew, dtype=np.float64)[ping_index]
+        c, s = np.cos(d[:, 2]), np.sin(d[:, 2])
+        return np.stack(
+            [d[:, 0] + c * p[:, 0] - s * p[:, 1], d[:, 1] + s * p[:, 0] + c * p[:, 1]], axis=-1
+        )
+
     def angular_span_grad(self) -> int:
         """Angular travel covered by the scan (grad), counting the last ping's step."""
         if self.n_pings < 2:
