@@ -1,0 +1,715 @@
+"""Robust wall lines and corners with covariance from one sonar sweep.
+
+The pipeline has three stages, each pure and each usable alone.
+
+Detection (per beam, streaming)
+-------------------------------
+Each ping is one beam of ``S`` samples. Beyond the blanking range (the transducer ring-down) the
+beam's own noise floor ``f`` and spread ``σ`` are estimated robustly,
+
+    f = median(x),      σ = max(σ_min, (q75(x) − q25(x)) / 1.349)
+
+(the inter-quartile range of Gaussian noise is 1.349 σ), so that the threshold follows the gain and
+the water of that beam instead of one global value. The wall is the **first strong return**: the
+first run of ``min_echo_samples`` samples above
+
+    θ = max(f + k σ,  min_strength,  f + ρ (max(x) − f))
+
+(``ρ`` = ``relative_strength`` skips diffuse floor and surface returns that are much weaker than the
+beam's strongest echo). Its range is the **leading edge**: the echo is box-smoothed over about one
+pulse length (speckle), and the edge is where it first comes within ``edge_drop_db`` (6 dB, half
+amplitude) of its smoothed peak, interpolated linearly between samples.
+
+Why the leading edge of the first return: the 25° vertical beam smears a wall echo outward (its
+tail reaches ``d / cos 12.5°``) and multipath ghosts arrive later than the direct echo, so the
+earliest strong energy is the wall itself. Why 6 dB below the peak and not half-way in counts: the
+display is logarithmic (~5 counts per dB), so half-way from floor to peak in counts is ~24 dB down,
+deep in the skirt of the 2° horizontal beam. At incidence ``i`` that skirt reaches the wall
+``r tan i · Δφ`` earlier than the beam axis does, a bias of several centimetres at 30° (measured
+on the simulator: −4 cm at 20–30°, against ±0.4 cm for the 6 dB edge at every incidence).
+
+Lines (per sweep)
+-----------------
+Echo points ``p_k`` (body frame, :meth:`sonar.scan.Scan.points_body_m`) are grouped into walls by
+sequential RANSAC: each round draws ``H`` point pairs at once (half of them near each other in ping
+order, where two points most likely lie on the same wall), scores every hypothesis on every point
+in one array operation with the MSAC cost ``Σ min(r², τ²)``, refines the best one by total least
+squares on its inliers (twice, tightening the inlier band to ``3σ``), splits the inliers at gaps
+along the line and removes them. Near-collinear walls are merged at the end.
+
+The total-least-squares line through ``N`` points with centroid ``c``, direction ``u`` and normal
+``n(α) = (cos α, sin α)`` is ``n·p = d``, ``d = n·c ≥ 0``. With the residual variance
+``σ² = Σ r² / (N − 2)`` and the spread ``S = Σ ((p − c)·u)²`` the standard line-fit covariance is
+``var(δ) = σ²/N`` for the offset at the centroid and ``var(α) = σ²/S``, independent. Moved to the
+origin, ``d = n(α)·c + δ``, so with ``t(α) = (−sin α, cos α)``::
+
+    J = [[1, t·c], [0, 1]],     cov(d, α) = J diag(σ²/N, σ²/S) Jᵀ
+
+Corners
+-------
+Two walls whose normals differ by at least ``min_corner_angle_rad`` (and by at most 180° minus it)
+meet at ``p = A⁻¹ (d1, d2)``, ``A = [n(α1); n(α2)]``. The intersection is kept as a corner when it
+lies at an end of both walls' observed extents (within ``corner_extension_m`` beyond it, since a
+corner is often beyond the sonar's range: in the paper's set-up both are at ≥ 5 m with a 5 m range)
+and each wall lies on the vehicle's side of the other (a convex corner seen from inside). Its
+covariance comes from the Jacobian of ``p`` in ``(d1, α1, d2, α2)``::
+
+    ∂p/∂d_k = A⁻¹ e_k,      ∂p/∂α_k = −A⁻¹ e_k (t(α_k)·p)
+
+with the two walls independent (their points are disjoint).
+
+The single-shot pose fix from these features lives in :mod:`sonar.posefix` and is re-exported here
+as :func:`pose_fix`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sonar.errors import ScanError
+from sonar.features import CornerFeature, Extraction, WallFeature
+from sonar.geometry import DEFAULT_SPEED_OF_SOUND_M_S, SonarMount, wrap_angle
+from sonar.posefix import PoseFixConfig, pose_fix
+from sonar.scan import Scan
+
+__all__ = [
+    "BeamDetections",
+    "LineConfig",
+    "PoseFixConfig",
+    "corner_jacobian",
+    "detect_ping",
+    "detect_scan",
+    "extract_features",
+    "fit_line_tls",
+    "intersect_walls",
+    "pose_fix",
+]
+
+_IQR_TO_SIGMA = 1.0 / 1.349
+
+
+@dataclass(frozen=True)
+class LineConfig:
+    """Settings of the robust extractor (defaults suit a Ping360 in a pool at 5–20 m range).
+
+    Detection
+    ---------
+    blanking_m
+        Samples nearer than this are ignored (transducer ring-down; a Ping360 saturates the first
+        ~0.2 m) (m).
+    detect_k
+        Noise-adaptive factor: an echo must exceed the beam's floor by ``detect_k`` robust sigmas.
+    min_strength
+        Absolute minimum echo strength (uint8 counts).
+    relative_strength
+        An echo must also reach this fraction of the way from the floor to the beam's strongest
+        sample; skips diffuse floor/surface returns well below the wall echo. 0 disables it.
+    min_noise_sigma
+        Floor on the robust noise sigma (counts): uint8 noise often has a zero inter-quartile range.
+    min_echo_samples
+        Consecutive samples above the threshold that make a return (rejects single-sample spikes;
+        a Ping360 pulse spans several samples).
+    smooth_samples
+        Box smoothing (samples, about one pulse length) of the echo before its edge is located;
+        tames the speckle.
+    edge_drop_db, display_counts_per_db
+        The leading edge is where the smoothed echo first comes within ``edge_drop_db`` of its
+        peak (−6 dB: half amplitude), on a display of ``display_counts_per_db`` counts per dB
+        (a Ping360 spreads about 50 dB over 0..255). Never below half-way from floor to peak.
+    peak_window_m
+        How far beyond the first crossing the peak of that return is searched (m).
+    edge_search_m
+        How far before the first crossing the leading-edge crossing may lie (m).
+
+    Lines
+    -----
+    ransac_hypotheses
+        Line hypotheses drawn per RANSAC round (all scored in one array operation).
+    ransac_inlier_m
+        Inlier band of a RANSAC hypothesis (m).
+    refine_min_inlier_m, refine_sigmas
+        After a TLS fit the band tightens to ``clip(refine_sigmas·σ, refine_min_inlier_m,
+        ransac_inlier_m)``.
+    min_inliers
+        Fewest points of a wall (per gap-free segment).
+    max_walls
+        Most RANSAC rounds (walls) per sweep.
+    min_pair_separation_m
+        Two points closer than this do not define a hypothesis (m).
+    local_pair_max_offset
+        Half the pairs join points at most this many pings apart.
+    max_gap_m
+        Inliers farther apart than this along a line start a new segment (m).
+    merge_angle_rad, merge_distance_m
+        Walls closer than both tolerances in ``(α, d)`` are refitted as one.
+    min_sigma_m
+        Floor on a wall's residual sigma (m), so that a perfect fit does not claim infinite
+        precision (range quantisation is ~4 mm at 5 m).
+
+    Corners
+    -------
+    min_corner_angle_rad
+        Smallest angle between two walls that makes a corner.
+    corner_extension_m
+        How far beyond a wall's observed end its corner may lie (m).
+    corner_end_tolerance_m
+        How far inside a wall's observed extent the corner may lie (m); farther in, the two lines
+        cross rather than meet.
+
+    seed
+        Seed of the default RNG when ``extract_features`` gets none (results are reproducible).
+    """
+
+    blanking_m: float = 0.3
+    detect_k: float = 6.0
+    min_strength: float = 30.0
+    relative_strength: float = 0.3
+    min_noise_sigma: float = 1.0
+    min_echo_samples: int = 3
+    smooth_samples: int = 5
+    edge_drop_db: float = 6.0
+    display_counts_per_db: float = 5.1
+    peak_window_m: float = 0.15
+    edge_search_m: float = 0.1
+    ransac_hypotheses: int = 128
+    ransac_inlier_m: float = 0.08
+    refine_min_inlier_m: float = 0.02
+    refine_sigmas: float = 3.0
+    min_inliers: int = 12
+    max_walls: int = 8
+    min_pair_separation_m: float = 0.3
+    local_pair_max_offset: int = 25
+    max_gap_m: float = 0.6
+    merge_angle_rad: float = math.radians(3.0)
+    merge_distance_m: float = 0.1
+    min_sigma_m: float = 0.003
+    min_corner_angle_rad: float = math.radians(30.0)
+    corner_extension_m: float = 2.5
+    corner_end_tolerance_m: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = {
+            "detect_k": self.detect_k,
+            "min_noise_sigma": self.min_noise_sigma,
+            "edge_drop_db": self.edge_drop_db,
+            "display_counts_per_db": self.display_counts_per_db,
+            "peak_window_m": self.peak_window_m,
+            "ransac_inlier_m": self.ransac_inlier_m,
+            "refine_min_inlier_m": self.refine_min_inlier_m,
+            "refine_sigmas": self.refine_sigmas,
+            "max_gap_m": self.max_gap_m,
+            "min_sigma_m": self.min_sigma_m,
+        }
+        non_negative = {
+            "blanking_m": self.blanking_m,
+            "min_strength": self.min_strength,
+            "edge_search_m": self.edge_search_m,
+            "min_pair_separation_m": self.min_pair_separation_m,
+            "merge_angle_rad": self.merge_angle_rad,
+            "merge_distance_m": self.merge_distance_m,
+            "corner_extension_m": self.corner_extension_m,
+            "corner_end_tolerance_m": self.corner_end_tolerance_m,
+        }
+        for name, v in positive.items():
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"LineConfig.{name} must be positive and finite, got {v!r}")
+        for name, v in non_negative.items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"LineConfig.{name} must be ≥ 0 and finite, got {v!r}")
+        if not 0.0 <= self.relative_strength < 1.0:
+            raise ValueError(f"LineConfig.relative_strength must be in [0, 1), got "
+                             f"{self.relative_strength!r}")
+        if not 0.0 < self.min_corner_angle_rad < math.pi / 2:
+            raise ValueError(f"LineConfig.min_corner_angle_rad must be in (0, π/2), got "
+                             f"{self.min_corner_angle_rad!r}")
+        ints = {
+            "min_echo_samples": (self.min_echo_samples, 1),
+            "smooth_samples": (self.smooth_samples, 1),
+            "ransac_hypotheses": (self.ransac_hypotheses, 1),
+            "min_inliers": (self.min_inliers, 3),
+            "max_walls": (self.max_walls, 1),
+            "local_pair_max_offset": (self.local_pair_max_offset, 2),
+        }
+        for name, (v, lo) in ints.items():
+            if v < lo:
+                raise ValueError(f"LineConfig.{name} must be ≥ {lo}, got {v!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class BeamDetections:
+    """The first strong return of every ping of a scan.
+
+    Attributes
+    ----------
+    range_m
+        Leading-edge range of the return (m), ``nan`` where a ping has none; shape ``(n,)``.
+    strength
+        Peak of that return (uint8 counts, ``nan`` where none).
+    noise_floor, noise_sigma
+        The beam's robust noise floor and spread (counts) beyond the blanking range.
+    """
+
+    range_m: NDArray[np.float64]
+    strength: NDArray[np.float64]
+    noise_floor: NDArray[np.float64]
+    noise_sigma: NDArray[np.float64]
+
+    @property
+    def n_echoes(self) -> int:
+        """How many pings have a return."""
+        return int(np.count_nonzero(np.isfinite(self.range_m)))
+
+
+# --------------------------------------------------------------------------------------------
+# Detection
+# --------------------------------------------------------------------------------------------
+
+
+def _check_ranges(ranges_m: NDArray[np.float64], n_samples: int) -> None:
+    if ranges_m.shape != (n_samples,):
+        raise ScanError(f"ranges_m has shape {ranges_m.shape}, expected ({n_samples},)")
+    if not np.all(np.isfinite(ranges_m)):
+        raise ScanError(f"ranges_m has non-finite values at samples "
+                        f"{np.flatnonzero(~np.isfinite(ranges_m))[:5].tolist()}")
+    if n_samples > 1 and not np.all(np.diff(ranges_m) > 0):
+        raise ScanError("ranges_m must increase strictly with the sample index")
+
+
+def _detect_rows(
+    x: NDArray[np.uint8], ranges_m: NDArray[np.float64], cfg: LineConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Detection of every row of ``x`` ``(n, S)``; one code path serves one ping and a scan."""
+    n, s_all = x.shape
+    nan = np.full(n, np.nan)
+    b0 = int(np.searchsorted(ranges_m, cfg.blanking_m))
+    m = s_all - b0
+    if n == 0 or m < max(4, cfg.min_echo_samples + 1):
+        return nan, nan.copy(), nan.copy(), nan.copy()
+    xs = x[:, b0:]
+    # One partition of the uint8 rows gives the median and both quartiles.
+    k_lo, k_hi = (m - 1) // 2, m // 2
+    q25, q75 = (m - 1) // 4, (3 * (m - 1)) // 4
+    part = np.partition(xs, sorted({q25, k_lo, k_hi, q75}), axis=1)
+    floor = 0.5 * (part[:, k_lo].astype(np.float64) + part[:, k_hi])
+    sigma = np.maximum(
+        (part[:, q75].astype(np.float64) - part[:, q25]) * _IQR_TO_SIGMA, cfg.min_noise_sigma
+    )
+    top = xs.max(axis=1).astype(np.float64)
+    thr = np.maximum(np.maximum(floor + cfg.detect_k * sigma, cfg.min_strength),
+                     floor + cfg.relative_strength * (top - floor))
+    above = xs > thr[:, None]
+    run = above[:, : m - cfg.min_echo_samples + 1].copy()
+    for k in range(1, cfg.min_echo_samples):
+        run &= above[:, k : m - cfg.min_echo_samples + 1 + k]
+    found = run.any(axis=1)
+    first = np.argmax(run, axis=1)  # first sample (relative to b0) of the first strong run
+    dr = float(ranges_m[-1] - ranges_m[0]) / max(s_all - 1, 1)
+    w_peak = max(cfg.min_echo_samples, int(math.ceil(cfg.peak_window_m / dr)))
+    w_back = int(math.ceil(cfg.edge_search_m / dr)) + 1
+    box = cfg.smooth_samples
+    hs = box // 2
+    span = w_back + w_peak
+    rows = np.arange(n)[:, None]
+    r_idx = np.arange(n)
+    # Samples around the first strong run: w_back before it, w_peak from it, hs of margin.
+    pos = first[:, None] - w_back + np.arange(-hs, span + hs)
+    raw = xs[rows, np.clip(pos, 0, m - 1)].astype(np.float64)
+    # Box smoothing over about one pulse length tames the speckle before the edge is located.
+    cs = np.zeros((n, raw.shape[1] + 1))
+    np.cumsum(raw, axis=1, out=cs[:, 1:])
+    sm = (cs[:, box:] - cs[:, :-box]) / box  # sm[:, q] is centred on sample first − w_back + q
+    sm = sm[:, :span]
+    q = np.arange(span)
+    ip = w_back + np.argmax(sm[:, w_back:], axis=1)
+    peak_sm = sm[r_idx, ip]
+    peak = raw[:, hs + w_back : hs + span].max(axis=1)
+    drop = cfg.edge_drop_db * cfg.display_counts_per_db
+    level = np.maximum(peak_sm - drop, floor + 0.5 * (peak_sm - floor))
+    usable = (first[:, None] - w_back + q[None, :]) >= 0
+    below = (sm < level[:, None]) & (q[None, :] < ip[:, None]) & usable
+    has_below = below.any(axis=1)
+    j = span - 1 - np.argmax(below[:, ::-1], axis=1)
+    j = np.clip(j, 0, span - 2)
+    v0, v1 = sm[r_idx, j], sm[r_idx, j + 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.clip((level - v0) / (v1 - v0), 0.0, 1.0)
+    frac = np.where(np.isfinite(frac), frac, 0.0)
+    i0 = np.clip(first - w_back + j + b0, 0, s_all - 2)
+    edge = ranges_m[i0] + frac * (ranges_m[i0 + 1] - ranges_m[i0])
+    # Nothing below the level before the peak (the echo rises inside the blanked zone): the
+    # earliest usable sample is the edge.
+    earliest = np.clip(first - w_back + np.argmax(usable, axis=1) + b0, 0, s_all - 1)
+    edge = np.where(has_below, edge, ranges_m[earliest])
+    rng_out = np.where(found, edge, np.nan)
+    strength = np.where(found, peak, np.nan)
+    return rng_out, strength, floor, sigma
+
+
+def detect_ping(
+    intensities: NDArray[np.uint8], ranges_m: NDArray[np.float64], config: LineConfig
+) -> tuple[float, float]:
+    """First strong return of one ping: ``(range_m, strength)``, both ``nan`` if none.
+
+    Streaming form of :func:`detect_scan` (same code, one row), for pings as they arrive.
+
+    Parameters
+    ----------
+    intensities
+        uint8 samples of the ping, first nearest the head, shape ``(S,)``.
+    ranges_m
+        Centre range of every sample (m), strictly increasing, shape ``(S,)``
+        (:func:`sonar.geometry.sample_ranges_m`).
+
+    Raises
+    ------
+    ScanError
+        Wrong dtype or shape, or ranges that are not finite and increasing.
+    """
+    x = np.asarray(intensities)
+    r = np.asarray(ranges_m, dtype=np.float64)
+    if x.dtype != np.uint8 or x.ndim != 1:
+        raise ScanError(f"intensities must be a 1-D uint8 array, got {x.dtype} {x.shape}")
+    _check_ranges(r, x.shape[0])
+    rng_m, strength, _, _ = _detect_rows(x[None, :], r, config)
+    return float(rng_m[0]), float(strength[0])
+
+
+def detect_scan(
+    scan: Scan, config: LineConfig, speed_of_sound_m_s: float = DEFAULT_SPEED_OF_SOUND_M_S
+) -> BeamDetections:
+    """First strong return of every ping of ``scan`` (vectorised :func:`detect_ping`)."""
+    if not (math.isfinite(speed_of_sound_m_s) and speed_of_sound_m_s > 0):
+        raise ScanError(f"speed_of_sound_m_s must be positive and finite, got "
+                        f"{speed_of_sound_m_s!r}")
+    ranges = scan.ranges_m(speed_of_sound_m_s)
+    r, s, f, sig = _detect_rows(scan.intensities, ranges, config)
+    return BeamDetections(r, s, f, sig)
+
+
+# --------------------------------------------------------------------------------------------
+# Line fitting
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Fit:
+    normal_rad: float
+    distance_m: float
+    centroid: NDArray[np.float64]
+    sigma2: float  # residual variance (m²)
+    spread: float  # Σ s², s along the line (m²)
+    n: int
+
+
+def fit_line_tls(points_m: NDArray[np.float64], min_sigma_m: float = 0.0) -> tuple[
+    float, float, NDArray[np.float64], float
+]:
+    """Total-least-squares line through ``points_m`` ``(N ≥ 3, 2)``.
+
+    Returns ``(distance_m, normal_rad, cov, sigma_m)``: the line ``n(α)·p = d`` (``d ≥ 0``), the
+    2×2 covariance of ``(d, α)`` (module docstring) and the residual sigma, floored at
+    ``min_sigma_m``.
+    """
+    p = np.asarray(points_m, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3 or not np.all(np.isfinite(p)):
+        raise ValueError(f"need ≥ 3 finite points (N, 2), got shape {p.shape}")
+    f = _tls(p)
+    cov = _wall_cov(f, min_sigma_m)
+    return f.distance_m, f.normal_rad, cov, math.sqrt(max(f.sigma2, min_sigma_m**2))
+
+
+def _tls(p: NDArray[np.float64]) -> _Fit:
+    n = p.shape[0]
+    c = p.mean(axis=0)
+    q = p - c
+    sxx, syy, sxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
+    alpha = theta + 0.5 * math.pi
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    d = ca * c[0] + sa * c[1]
+    if d < 0:
+        alpha, d = alpha + math.pi, -d
+    # Eigenvalues of the scatter matrix: the residual and along-line sums of squares.
+    half_tr, disc = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    lam_min, lam_max = max(half_tr - disc, 0.0), half_tr + disc
+    sigma2 = lam_min / max(n - 2, 1)
+    return _Fit(float(wrap_angle(alpha)), d, c, sigma2, lam_max, n)
+
+
+def _wall_cov(f: _Fit, min_sigma_m: float) -> NDArray[np.float64]:
+    s2 = max(f.sigma2, min_sigma_m**2)
+    var_off = s2 / f.n
+    var_a = s2 / max(f.spread, 1e-12)
+    tc = -math.sin(f.normal_rad) * f.centroid[0] + math.cos(f.normal_rad) * f.centroid[1]
+    return np.array([[var_off + tc * tc * var_a, tc * var_a], [tc * var_a, var_a]])
+
+
+def _residuals(p: NDArray[np.float64], f: _Fit) -> NDArray[np.float64]:
+    return np.abs(p[:, 0] * math.cos(f.normal_rad) + p[:, 1] * math.sin(f.normal_rad)
+                  - f.distance_m)
+
+
+@dataclass
+class _Segment:
+    idx: NDArray[np.intp]  # indices into the sweep's points
+    fit: _Fit
+
+
+def _draw_pairs(
+    m: int, cfg: LineConfig, rng: np.random.Generator
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    h = cfg.ransac_hypotheses
+    i = rng.integers(0, m, size=h)
+    h_local = h // 2
+    off = rng.integers(2, max(3, min(cfg.local_pair_max_offset, m - 1) + 1), size=h_local)
+    j = np.empty(h, dtype=np.intp)
+    j[:h_local] = (i[:h_local] + off) % m
+    j[h_local:] = rng.integers(0, m, size=h - h_local)
+    return i.astype(np.intp), j
+
+
+def _ransac_segments(
+    pts: NDArray[np.float64], cfg: LineConfig, rng: np.random.Generator
+) -> list[_Segment]:
+    remaining = np.arange(pts.shape[0])
+    out: list[_Segment] = []
+    tau2 = cfg.ransac_inlier_m**2
+    for _ in range(cfg.max_walls):
+        m = remaining.shape[0]
+        if m < cfg.min_inliers:
+            break
+        p = pts[remaining]
+        i, j = _draw_pairs(m, cfg, rng)
+        u = p[j] - p[i]
+        ln = np.hypot(u[:, 0], u[:, 1])
+        ok = ln > cfg.min_pair_separation_m
+        if not np.any(ok):
+            break
+        i, u, ln = i[ok], u[ok], ln[ok]
+        nrm = np.stack([-u[:, 1], u[:, 0]], axis=0) / ln  # (2, H)
+        d = np.einsum("ij,ji->i", p[i], nrm)  # n·p_i per hypothesis
+        r = p @ nrm - d  # (m, H)
+        r *= r
+        np.minimum(r, tau2, out=r)
+        best = int(np.argmin(r.sum(axis=0)))
+        inl = np.flatnonzero(r[:, best] < tau2)
+        if inl.shape[0] < cfg.min_inliers:
+            break
+        fit = _tls(p[inl])
+        for _ in range(2):
+            tol = min(max(cfg.refine_sigmas * math.sqrt(fit.sigma2), cfg.refine_min_inlier_m),
+                      cfg.ransac_inlier_m)
+            new = np.flatnonzero(_residuals(p, fit) < tol)
+            if new.shape[0] < 3:
+                break
+            inl = new
+            fit = _tls(p[inl])
+        out += _split_on_gaps(remaining[inl], pts, fit, cfg)
+        remaining = np.delete(remaining, inl)
+    return out
+
+
+def _split_on_gaps(
+    idx: NDArray[np.intp], pts: NDArray[np.float64], fit: _Fit, cfg: LineConfig
+) -> list[_Segment]:
+    u = np.array([-math.sin(fit.normal_rad), math.cos(fit.normal_rad)])
+    s = pts[idx] @ u
+    order = np.argsort(s)
+    cuts = np.flatnonzero(np.diff(s[order]) > cfg.max_gap_m) + 1
+    out = []
+    for part in np.split(order, cuts):
+        if part.shape[0] >= cfg.min_inliers:
+            sel = idx[part]
+            out.append(_Segment(sel, _tls(pts[sel]) if len(cuts) else fit))
+    return out
+
+
+def _same_line(a: _Fit, b: _Fit, cfg: LineConfig) -> bool:
+    da = abs(float(wrap_angle(a.normal_rad - b.normal_rad)))
+    if da < cfg.merge_angle_rad and abs(a.distance_m - b.distance_m) < cfg.merge_distance_m:
+        return True
+    # Lines through the origin: (d, α) and (−d, α + π) are the same line.
+    da_flip = abs(float(wrap_angle(a.normal_rad - b.normal_rad - math.pi)))
+    return bool(da_flip < cfg.merge_angle_rad and a.distance_m + b.distance_m < cfg.merge_distance_m)
+
+
+def _merge(segs: list[_Segment], pts: NDArray[np.float64], cfg: LineConfig) -> list[_Segment]:
+    merged = True
+    while merged and len(segs) > 1:
+        merged = False
+        for a in range(len(segs)):
+            for b in range(a + 1, len(segs)):
+                if _same_line(segs[a].fit, segs[b].fit, cfg):
+                    idx = np.concatenate([segs[a].idx, segs[b].idx])
+                    segs[a] = _Segment(idx, _tls(pts[idx]))
+                    del segs[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return segs
+
+
+def _wall_feature(
+    seg: _Segment, pts: NDArray[np.float64], t_ns: NDArray[np.int64], cfg: LineConfig
+) -> WallFeature:
+    f = seg.fit
+    u = np.array([-math.sin(f.normal_rad), math.cos(f.normal_rad)])
+    s = (pts[seg.idx] - f.centroid) @ u
+    foot = f.centroid - (float(f.centroid @ _normal(f.normal_rad)) - f.distance_m) * _normal(
+        f.normal_rad
+    )
+    ends = np.stack([foot + s.min() * u, foot + s.max() * u])
+    return WallFeature(
+        distance_m=f.distance_m,
+        normal_rad=f.normal_rad,
+        cov=_wall_cov(f, cfg.min_sigma_m),
+        endpoints_m=ends,
+        n_points=int(seg.idx.shape[0]),
+        t_ns=int(round(float(np.mean(t_ns[seg.idx])))),
+    )
+
+
+def _normal(a: float) -> NDArray[np.float64]:
+    return np.array([math.cos(a), math.sin(a)])
+
+
+# --------------------------------------------------------------------------------------------
+# Corners
+# --------------------------------------------------------------------------------------------
+
+
+def intersect_walls(
+    d1: float, a1: float, d2: float, a2: float
+) -> NDArray[np.float64] | None:
+    """Intersection of ``n(a1)·p = d1`` and ``n(a2)·p = d2`` (None when parallel within 1e-9)."""
+    det = math.sin(a2 - a1)  # det [[cos a1, sin a1], [cos a2, sin a2]]
+    if abs(det) < 1e-9:
+        return None
+    x = (d1 * math.sin(a2) - d2 * math.sin(a1)) / det
+    y = (d2 * math.cos(a1) - d1 * math.cos(a2)) / det
+    return np.array([x, y])
+
+
+def corner_jacobian(d1: float, a1: float, d2: float, a2: float) -> NDArray[np.float64]:
+    """Jacobian ``∂p/∂(d1, α1, d2, α2)`` ``(2, 4)`` of the walls' intersection (module docstring)."""
+    p = intersect_walls(d1, a1, d2, a2)
+    if p is None:
+        raise ValueError(f"parallel walls have no intersection: α1={a1!r}, α2={a2!r}")
+    a_inv = np.linalg.inv(np.array([[math.cos(a1), math.sin(a1)], [math.cos(a2), math.sin(a2)]]))
+    t1 = -math.sin(a1) * p[0] + math.cos(a1) * p[1]
+    t2 = -math.sin(a2) * p[0] + math.cos(a2) * p[1]
+    return np.column_stack([a_inv[:, 0], -a_inv[:, 0] * t1, a_inv[:, 1], -a_inv[:, 1] * t2])
+
+
+def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
+    out: list[CornerFeature] = []
+    for a in range(len(walls)):
+        for b in range(a + 1, len(walls)):
+            wa, wb = walls[a], walls[b]
+            ang = abs(float(wrap_angle(wa.normal_rad - wb.normal_rad)))
+            if not cfg.min_corner_angle_rad <= ang <= math.pi - cfg.min_corner_angle_rad:
+                continue
+            p = intersect_walls(wa.distance_m, wa.normal_rad, wb.distance_m, wb.normal_rad)
+            if p is None or not (_at_an_end(p, wa, cfg) and _at_an_end(p, wb, cfg)):
+                continue
+            # Convex corner seen from inside: each wall lies on the vehicle's side of the other.
+            if not (_in_front(wa, wb) and _in_front(wb, wa)):
+                continue
+            j = corner_jacobian(wa.distance_m, wa.normal_rad, wb.distance_m, wb.normal_rad)
+            c4 = np.zeros((4, 4))
+            c4[:2, :2], c4[2:, 2:] = wa.cov, wb.cov
+            cov = j @ c4 @ j.T
+            out.append(CornerFeature(p, 0.5 * (cov + cov.T), (a, b),
+                                     int(round(0.5 * (wa.t_ns + wb.t_ns)))))
+    return out
+
+
+def _at_an_end(p: NDArray[np.float64], w: WallFeature, cfg: LineConfig) -> bool:
+    u = np.array([-math.sin(w.normal_rad), math.cos(w.normal_rad)])
+    s0, s1 = sorted((float(w.endpoints_m[0] @ u), float(w.endpoints_m[1] @ u)))
+    s = float(p @ u)
+    ext, tol = cfg.corner_extension_m, cfg.corner_end_tolerance_m
+    near_low = s0 - ext <= s <= s0 + tol
+    near_high = s1 - tol <= s <= s1 + ext
+    return near_low or near_high
+
+
+def _in_front(w: WallFeature, other: WallFeature) -> bool:
+    mid = 0.5 * (w.endpoints_m[0] + w.endpoints_m[1])
+    return bool(float(mid @ _normal(other.normal_rad)) < other.distance_m)
+
+
+# --------------------------------------------------------------------------------------------
+# The extractor
+# --------------------------------------------------------------------------------------------
+
+
+def extract_features(
+    scan: Scan,
+    mount: SonarMount,
+    config: LineConfig = LineConfig(),  # noqa: B008 - frozen, immutable default
+    *,
+    detections: BeamDetections | None = None,
+    deskew: NDArray[np.float64] | None = None,
+    rng: np.random.Generator | None = None,
+    speed_of_sound_m_s: float = DEFAULT_SPEED_OF_SOUND_M_S,
+) -> Extraction:
+    """Walls and corners of one sweep, in the body frame (module docstring).
+
+    Parameters
+    ----------
+    scan, mount
+        The sweep and where the head sits (its offset is applied to the points).
+    detections
+        Per-ping returns from :func:`detect_scan` (or collected live from :func:`detect_ping`);
+        computed here with ``speed_of_sound_m_s`` when omitted.
+    deskew
+        Per-ping pose relative to the reference pose, ``(n_pings, 3)``
+        (:meth:`sonar.scan.Scan.points_body_m`).
+    rng
+        Generator for RANSAC; a fixed-seed one (``config.seed``) when omitted, so a scan always
+        gives the same features.
+
+    Returns
+    -------
+    Extraction
+        ``walls`` (largest first), ``corners`` (indexing ``walls``), the echo points used, and a
+        ``reason`` when nothing was found. ``fix`` is None: see :func:`pose_fix`.
+
+    Raises
+    ------
+    ScanError
+        Detections or de-skew that do not fit the scan, or non-finite de-skew.
+    """
+    det = detections if detections is not None else detect_scan(scan, config, speed_of_sound_m_s)
+    if det.range_m.shape != (scan.n_pings,):
+        raise ScanError(f"detections cover {det.range_m.shape} pings, the scan has {scan.n_pings}")
+    if deskew is not None:
+        dk = np.asarray(deskew, dtype=np.float64)
+        if dk.shape != (scan.n_pings, 3) or not np.all(np.isfinite(dk)):
+            raise ScanError(f"deskew must be finite with shape ({scan.n_pings}, 3), got "
+                            f"{dk.shape}" + ("" if dk.shape != (scan.n_pings, 3) else
+                                             " with non-finite values"))
+    r = det.range_m
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero(np.isfinite(r) & (r > 0))
+    if idx.shape[0] == 0:
+        return Extraction(reason=f"no echoes in {scan.n_pings} pings")
+    pts = scan.points_body_m(idx, r[idx], mount, deskew)
+    t_ns = scan.t_ns[idx]
+    if idx.shape[0] < config.min_inliers:
+        return Extraction(points_m=pts, reason=f"only {idx.shape[0]} echoes, a wall needs "
+                                               f"{config.min_inliers}")
+    gen = rng if rng is not None else np.random.default_rng(config.seed)
+    segs = _merge(_ransac_segments(pts, config, gen), pts, config)
+    segs.sort(key=lambda s: -s.idx.shape[0])
+    walls = [_wall_feature(s, pts, t_ns, config) for s in segs]
+    corners = _corners(walls, config)
+    reason = "" if walls else f"no wall of ≥ {config.min_inliers} points among {len(idx)} echoes"
+    return Extraction(tuple(walls), tuple(corners), pts, None, reason)
