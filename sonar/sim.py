@@ -153,6 +153,44 @@ def constant_velocity_trajectory(
     return trajectory
 
 
+def hovering_trajectory(
+    x_m: float,
+    y_m: float,
+    yaw_rad: float,
+    depth_m: float = 1.0,
+    *,
+    rng: np.random.Generator,
+    drift_m: float = 0.05,
+    yaw_drift_rad: float = math.radians(1.0),
+    period_s: tuple[float, float] = (4.0, 30.0),
+    n_terms: int = 4,
+) -> Trajectory:
+    """A vehicle holding station imperfectly: a smooth random wander about a set pose.
+
+    Each of x, y and yaw is its set value plus ``Σ_k a_k sin(2π t / T_k + φ_k)`` over ``n_terms``
+    terms with periods ``T_k`` log-uniform in ``period_s``, phases uniform and amplitudes scaled so
+    that the RMS offset is ``drift_m`` (x and y each) and ``yaw_drift_rad``. The randomness is drawn
+    once, here; the returned function of ``t_ns`` is deterministic. Depth is held.
+    """
+    if n_terms < 1 or drift_m < 0 or yaw_drift_rad < 0 or not 0 < period_s[0] <= period_s[1]:
+        raise ValueError(
+            f"bad hovering drift: n_terms {n_terms}, drift {drift_m} m, yaw {yaw_drift_rad} rad, "
+            f"periods {period_s} s"
+        )
+    lo, hi = math.log(period_s[0]), math.log(period_s[1])
+    omega = 2.0 * math.pi / np.exp(rng.uniform(lo, hi, size=(3, n_terms)))
+    phase = rng.uniform(0.0, 2.0 * math.pi, size=(3, n_terms))
+    amp = rng.rayleigh(1.0, size=(3, n_terms))
+    rms = np.array([drift_m, drift_m, yaw_drift_rad])
+    amp *= (rms / np.sqrt(0.5 * np.sum(amp**2, axis=1)))[:, None]
+
+    def trajectory(t_ns: int) -> VehiclePose:
+        off = np.sum(amp * np.sin(omega * (t_ns * 1e-9) + phase), axis=1)
+        return VehiclePose(x_m + off[0], y_m + off[1], yaw_rad + off[2], depth_m)
+
+    return trajectory
+
+
 @dataclass(frozen=True)
 class SonarSimConfig:
     """Device settings and the physical and noise constants of the simulator.
@@ -174,6 +212,13 @@ class SonarSimConfig:
         Depth of the floor (m); the surface is at 0.
     horizontal_beam_deg, vertical_beam_deg
         −3 dB full widths of the two-way beam (Ping360: 2° × 25°).
+    tilt_deg
+        Elevation of the beam axis below the horizontal (deg, positive down): a head mounted
+        tilted or a vehicle trimmed nose-down. 0 for the paper's levelled vehicle.
+    water_speed_of_sound_m_s
+        The true speed of sound in the pool (m/s) when it differs from the ``speed_of_sound_m_s``
+        the device and the processing assume (fresh water: 1482 m/s at 20 °C, 1497 m/s at 25 °C).
+        An echo from true range ``r`` then appears at ``r · c_assumed / c_true``. ``None``: equal.
     gain_setting
         Device gain 0 (low), 1 (normal), 2 (high); adds ``gain_setting × gain_step_db``.
     gain_step_db
@@ -200,8 +245,12 @@ class SonarSimConfig:
         Two-way power losses of the multipath paths via the surface, the floor and a wall (dB); a
         calm water surface from below is a near-perfect but rippled mirror, concrete or tiles
         reflect about half the power at 750 kHz.
+    edge_surface_loss_db, edge_floor_loss_db
+        Loss (dB) of the retro-reflection at the wall–surface and wall–floor junctions relative to
+        the normal-incidence mirror echo: 6 dB for the apex ray's half amplitude plus the plane's
+        one-bounce loss (rippled surface 1.5 dB, floor 3.5 dB).
     multipath
-        Whether ghost paths are rendered.
+        Whether ghost paths (images, wall mirrors, junction echoes) are rendered.
     multipath_jitter_db
         σ of the per-ping log-normal fluctuation of every ghost path (dB).
     speckle
@@ -226,6 +275,8 @@ class SonarSimConfig:
     water_depth_m: float = 2.0
     horizontal_beam_deg: float = 2.0
     vertical_beam_deg: float = 25.0
+    tilt_deg: float = 0.0
+    water_speed_of_sound_m_s: float | None = None
     gain_setting: int = 0
     gain_step_db: float = 6.0
     dynamic_range_db: float = 50.0
@@ -235,11 +286,13 @@ class SonarSimConfig:
     specular_db: float = 10.0
     specular_width_deg: float = 2.0
     absorption_db_per_m: float = 0.1
-    floor_backscatter_db: float = -10.0
+    floor_backscatter_db: float = -6.0
     surface_backscatter_db: float = -16.0
     surface_mirror_loss_db: float = 3.0
     floor_mirror_loss_db: float = 6.0
     wall_mirror_loss_db: float = 6.0
+    edge_surface_loss_db: float = 7.5
+    edge_floor_loss_db: float = 9.5
     multipath: bool = True
     multipath_jitter_db: float = 3.0
     speckle: bool = True
@@ -264,6 +317,15 @@ class SonarSimConfig:
             math.isfinite(self.ping_interval_s) and self.ping_interval_s > 0
         ):
             raise ValueError(f"ping_interval_s must be positive or None, got {self.ping_interval_s!r}")
+        if self.water_speed_of_sound_m_s is not None and not (
+            math.isfinite(self.water_speed_of_sound_m_s) and self.water_speed_of_sound_m_s > 0
+        ):
+            raise ValueError(
+                f"water_speed_of_sound_m_s must be positive or None, "
+                f"got {self.water_speed_of_sound_m_s!r}"
+            )
+        if not (math.isfinite(self.tilt_deg) and abs(self.tilt_deg) < 60.0):
+            raise ValueError(f"tilt_deg must be within ±60°, got {self.tilt_deg!r}")
         if not (math.isfinite(self.water_depth_m) and self.water_depth_m > 0):
             raise ValueError(f"water_depth_m must be positive, got {self.water_depth_m!r}")
         for name in ("horizontal_beam_deg", "vertical_beam_deg", "dynamic_range_db"):
@@ -344,6 +406,10 @@ class SonarSimulator:
         self.counts_per_db = 255.0 / c.dynamic_range_db
         self.sigma_h_rad = math.radians(c.horizontal_beam_deg) * FWHM_TO_SIGMA
         self.sigma_v_rad = math.radians(c.vertical_beam_deg) * FWHM_TO_SIGMA
+        self.tilt_rad = math.radians(c.tilt_deg)
+        c_true = c.water_speed_of_sound_m_s or c.speed_of_sound_m_s
+        # Displayed range per true metre: the device converts time with the assumed speed.
+        self.range_scale = c.speed_of_sound_m_s / c_true
         self.sigma_s_rad = math.radians(c.specular_width_deg)
         if c.n_subrays == 1:
             self.sub_offsets_rad = np.zeros(1)
@@ -482,6 +548,14 @@ class SonarSimulator:
             np.column_stack([pts, z])[keep], size[keep], 10.0 ** (level[keep] / 10.0)
         )
 
+    def _wv(self, beta_rad: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Two-way vertical beam weight at elevation ``β`` (rad, positive down)."""
+        return np.exp(-0.5 * ((beta_rad - self.tilt_rad) / self.sigma_v_rad) ** 2)
+
+    def _cell(self, r_true_m: NDArray[np.float64]) -> NDArray[np.intp]:
+        """Fine-grid cell of an echo from true one-way range ``r`` (displayed at ``r · scale``)."""
+        return np.floor(r_true_m * (self.range_scale / self.fine_m)).astype(np.intp)
+
     def _g(self, cos_theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Diffuse and specular backscatter per unit solid angle at incidence ``θ``."""
         c = self.config
@@ -505,21 +579,22 @@ class SonarSimulator:
         """
         c = self.config
         n_el = c.n_elevation
+        # Elevations (positive down) of the wall inside ±3 σ_v of the beam axis.
         bmax = 3.0 * self.sigma_v_rad
-        lo = np.maximum(np.arctan2(0.0 - head_z_m, d_m), -bmax)
-        hi = np.minimum(np.arctan2(c.water_depth_m - head_z_m, d_m), bmax)
+        lo = np.maximum(np.arctan2(0.0 - head_z_m, d_m), self.tilt_rad - bmax)
+        hi = np.minimum(np.arctan2(c.water_depth_m - head_z_m, d_m), self.tilt_rad + bmax)
         ok = (hi > lo) & np.isfinite(d_m) & (gain > 0)
         lo, hi, d, ch, g0, pi = lo[ok], hi[ok], d_m[ok], cos_h[ok], gain[ok], ping_idx[ok]
         db = (hi - lo) / n_el
         beta = lo[:, None] + (np.arange(n_el) + 0.5)[None, :] * db[:, None]  # (rows, n_el)
         cb = np.cos(beta)
         r = d[:, None] / cb
-        wv = np.exp(-0.5 * (beta / self.sigma_v_rad) ** 2)
+        wv = self._wv(beta)
         diff, spec = self._g(ch[:, None] * cb)
         loss = 10.0 ** (-2.0 * c.absorption_db_per_m * r / 10.0) / r**2
         base = (10.0 ** (c.wall_level_db / 10.0)) * (g0 * db)[:, None] * wv * loss
         n_fine = self.n_samples * FINE
-        cell = np.floor(r / self.fine_m).astype(np.intp)
+        cell = self._cell(r)
         inr = cell < n_fine
         flat = (pi[:, None] * n_fine + cell)[inr]
         return flat, (base * diff)[inr], (base * spec)[inr]
@@ -586,12 +661,19 @@ class SonarSimulator:
             np.concatenate(rows_z),
             np.concatenate(rows_g),
         )
+        if c.multipath:
+            e_flat, e_pow = self._edge_deposits(pidx.ravel(), t1.ravel(), cos1.ravel(), head_z, w)
+            flat = np.concatenate([flat, e_flat])
+            p_diff = np.concatenate([p_diff, np.zeros_like(e_pow)])
+            p_spec = np.concatenate([p_spec, e_pow])
         size = n * n_fine
         diffuse = _accumulate(flat, p_diff, size).reshape(n, n_fine)
         specular = _accumulate(flat, p_spec, size).reshape(n, n_fine)
         if clutter.power.size:
             diffuse += self._clutter_power(clutter, head_xy, head_z, beam)
-        diffuse += np.repeat(self._plane_power(head_z, t1, w), FINE, axis=1) * self.fine_m
+        # Per true metre → per fine cell of displayed range.
+        plane = self._plane_power(head_z, t1, w) * (self.fine_m / self.range_scale)
+        diffuse += np.repeat(plane, FINE, axis=1)
 
         # Pulse and sampling: speckle on the diffuse part, then a boxcar of the pulse length.
         if c.speckle:
@@ -616,29 +698,90 @@ class SonarSimulator:
             u = 255.0 + self.counts_per_db * (10.0 * np.log10(p) + gain_db)
         return np.clip(np.rint(u), 0, 255).astype(np.uint8)
 
+    def _edge_deposits(
+        self,
+        ping_idx: NDArray[np.intp],
+        d_m: NDArray[np.float64],
+        cos_h: NDArray[np.float64],
+        head_z: NDArray[np.float64],
+        w: NDArray[np.float64],
+    ) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+        """Retro-reflections of the wall–surface and wall–floor junctions, one per sub-ray.
+
+        In the vertical plane the junction is a right-angle dihedral: a ray that meets both faces
+        returns parallel to itself, so the head sees its own image in the edge at one-way range
+        ``√(d² + h²)`` whatever the elevation (``h``: head height below the surface or above the
+        floor). Horizontally the wall is still a mirror, so the return needs near-normal incidence
+        like the specular lobe. Its power is ``10^(−edge_loss/10)`` × the normal-incidence mirror
+        echo (the apex ray's half amplitude and the plane's reflection loss), weighted by the
+        vertical beam at the edge's elevation ``atan(h / d)``.
+        """
+        c = self.config
+        n = head_z.size
+        n_sub = w.shape[1]
+        i_h = np.arccos(np.clip(cos_h, 0.0, 1.0))
+        mirror = (
+            10.0 ** ((c.wall_level_db + c.specular_db) / 10.0)
+            * math.sqrt(2.0 * math.pi)
+            * self.sigma_s_rad
+            * w.ravel()
+            * np.exp(-0.5 * (i_h / self.sigma_s_rad) ** 2)
+        )
+        n_fine = self.n_samples * FINE
+        flats, pows = [], []
+        for h, sign, loss_db in (
+            (head_z, -1.0, c.edge_surface_loss_db),
+            (c.water_depth_m - head_z, 1.0, c.edge_floor_loss_db),
+        ):
+            hh = np.repeat(h, n_sub)
+            r = np.hypot(d_m, hh)
+            beta = sign * np.arctan2(hh, d_m)
+            jitter = np.repeat(
+                10.0 ** (self.rng.normal(0.0, c.multipath_jitter_db, size=n) / 10.0), n_sub
+            )
+            pw = (
+                mirror
+                * 10.0 ** (-loss_db / 10.0)
+                * jitter
+                * self._wv(beta)
+                * 10.0 ** (-2.0 * c.absorption_db_per_m * r / 10.0)
+                / r**2
+            )
+            ok = np.isfinite(r)
+            cell = self._cell(r[ok])
+            inr = cell < n_fine
+            flats.append(ping_idx[ok][inr] * n_fine + cell[inr])
+            pows.append(pw[ok][inr])
+        return np.concatenate(flats), np.concatenate(pows)
+
     def _plane_power(
         self, head_z: NDArray[np.float64], t1: NDArray[np.float64], w: NDArray[np.float64]
     ) -> NDArray[np.float64]:
         """Floor and surface backscatter power per metre of range, ``(n, n_samples)``."""
         c = self.config
-        r = self.ranges_m[None, :]
+        r_true = self.ranges_m / self.range_scale
+        r = r_true[None, :]
         out = np.zeros((head_z.size, self.n_samples))
-        for h, mu_db in (
-            (c.water_depth_m - head_z, c.floor_backscatter_db),
-            (head_z, c.surface_backscatter_db),
+        for h, sign, mu_db in (
+            (c.water_depth_m - head_z, 1.0, c.floor_backscatter_db),
+            (head_z, -1.0, c.surface_backscatter_db),
         ):
             hh = h[:, None]
             valid = r > hh
             sb = np.where(valid, np.minimum(hh / r, 1.0), 0.0)  # sin β
             beta = np.arcsin(sb)
             cb = np.sqrt(1.0 - sb**2)
-            x = r * cb  # horizontal distance of the plane patch
-            # Fraction of the horizontal beam whose first wall lies beyond x.
-            seen = np.einsum("nj,njk->nk", w, (x[:, None, :] < t1[:, :, None]).astype(np.float64))
+            # Fraction of the horizontal beam whose first wall lies beyond the patch: sub-ray j
+            # sees the plane while √(r² − h²) < d_j, i.e. r < √(d_j² + h²). A step of −w_j at that
+            # sample, summed along range, gives it in O(n · N) rather than O(n · n_sub · N).
+            stop = np.searchsorted(r_true, np.hypot(t1, hh))  # (n, n_sub)
+            steps = np.zeros((head_z.size, self.n_samples + 1))
+            np.add.at(steps, (np.arange(head_z.size)[:, None], stop), -w)
+            seen = np.maximum(1.0 + np.cumsum(steps[:, :-1], axis=1), 0.0)
             with np.errstate(divide="ignore", invalid="ignore"):
                 dens = (
                     10.0 ** ((c.wall_level_db + mu_db) / 10.0)
-                    * np.exp(-0.5 * (beta / self.sigma_v_rad) ** 2)
+                    * self._wv(sign * beta)
                     * sb
                     * np.where(cb > 0, sb / cb, 0.0)
                     / r**3
@@ -663,13 +806,13 @@ class SonarSimulator:
         r = np.hypot(rh, dz)
         phi = np.angle(np.exp(1j * (np.arctan2(dxy[..., 1], dxy[..., 0]) - beam[:, None])))
         beta = np.arctan2(dz, rh)
-        wgt = np.exp(-0.5 * (phi / self.sigma_h_rad) ** 2 - 0.5 * (beta / self.sigma_v_rad) ** 2)
+        wgt = np.exp(-0.5 * (phi / self.sigma_h_rad) ** 2) * self._wv(beta)
         tot = clutter.power[None, :] * wgt / np.maximum(r, 0.05) ** 4  # (n, B)
         k = np.linspace(-2.0, 2.0, 9)
         kw = np.exp(-0.5 * k**2)
         kw /= kw.sum()
         rr = r[..., None] + k * (clutter.size_m[None, :, None] / 4.0)  # (n, B, 9)
-        cell = np.floor(rr / self.fine_m).astype(np.intp)
+        cell = self._cell(rr)
         pw = np.broadcast_to(tot[..., None] * kw, cell.shape)
         ok = (cell >= 0) & (cell < n_fine) & (pw > 1e-12)
         flat = (np.arange(n)[:, None, None] * n_fine + cell)[ok]

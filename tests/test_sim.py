@@ -15,6 +15,7 @@ from sonar.sim import (
     VehiclePose,
     _raycast_many,
     constant_velocity_trajectory,
+    hovering_trajectory,
     static_trajectory,
 )
 
@@ -98,7 +99,7 @@ def test_moving_vehicle_each_ping_at_its_own_pose() -> None:
 
 
 def test_obstacle_segment_echoes() -> None:
-    obstacle = [[[22.0, 4.5], [22.0, 5.5]]]  # a plate 1 m left... ahead-left of the vehicle
+    obstacle = [[[22.0, 4.5], [22.0, 5.5]]]  # a 1 m plate 2 m straight ahead of the vehicle
     pool = PoolMap.from_points([[0, 0], [25, 0], [25, 7], [0, 7]], obstacle)
     pose = VehiclePose(20.0, 5.0, 0.0)
     with_obs = sim_for(pool, seed=5).sweep(static_trajectory(20.0, 5.0, 0.0), 0, [0] * 8)
@@ -111,7 +112,7 @@ def test_obstacle_segment_echoes() -> None:
         assert abs(leading_edge_m(p.intensities, r) - 2.0) <= EDGE_TOL_SAMPLES * SAMPLE_M
         assert p.intensities[near].max() >= 230
         assert q.intensities[near].max() < 150  # only floor/surface/noise there without it
-    # The obstacle shadows the wall behind it (5 m away) along the beam centre... no strong wall echo
+    # The plate shadows the right wall behind it (5 m away): no strong wall echo there.
     far = (r > 4.9) & (r < 5.0)
     assert max(int(p.intensities[far].max()) for p in with_obs) < 220
 
@@ -218,3 +219,37 @@ def test_batched_ray_cast_matches_poolmap() -> None:
         t0, s0, c0 = pool.raycast(origins[i], bearings[i])
         assert t[i] == pytest.approx(t0[0], rel=1e-12) and seg[i] == s0[0]
         assert cos[i] == pytest.approx(c0[0], rel=1e-9)
+
+
+def test_speed_of_sound_mismatch_scales_the_displayed_range() -> None:
+    # The device assumes 1500 m/s, the pool is 20 °C fresh water (1482 m/s): echoes appear farther.
+    sim = sim_for(seed=13, water_speed_of_sound_m_s=1482.0)
+    pings = sim.sweep(static_trajectory(21.0, 3.0, 0.0), 0, [0] * 5)
+    expected = 4.0 * 1500.0 / 1482.0  # 4.049 m
+    for p in pings:
+        assert abs(leading_edge_m(p.intensities, sim.ranges_m) - expected) <= 2 * SAMPLE_M
+
+
+def test_tilted_beam_moves_the_floor_return_nearer() -> None:
+    # Tilting the beam 15° down puts the floor (1 m below the head) in the beam's centre at
+    # 1 m / sin 15° ≈ 3.9 m instead of in its lower edge: more floor echo at 2–4 m.
+    tr = static_trajectory(12.0, 3.5, 0.0)
+    level = sim_for(seed=14).sweep(tr, 0, [200] * 20)
+    tilted = sim_for(seed=14, tilt_deg=15.0).sweep(tr, 0, [200] * 20)
+    r = sim_for().ranges_m
+    band = (r > 2.0) & (r < 4.0)
+    m_level = np.median([p.intensities[band] for p in level])
+    m_tilted = np.median([p.intensities[band] for p in tilted])
+    assert m_tilted > m_level + 20, (m_level, m_tilted)
+
+
+def test_hovering_trajectory_is_deterministic_and_small() -> None:
+    a = hovering_trajectory(21.0, 3.0, 0.0, rng=np.random.default_rng(1), drift_m=0.05)
+    b = hovering_trajectory(21.0, 3.0, 0.0, rng=np.random.default_rng(1), drift_m=0.05)
+    t = [k * 31_000_000 for k in range(400)]
+    xa = np.array([[a(k).x_m, a(k).y_m, a(k).yaw_rad] for k in t])
+    xb = np.array([[b(k).x_m, b(k).y_m, b(k).yaw_rad] for k in t])
+    np.testing.assert_array_equal(xa, xb)
+    off = xa[:, :2] - np.array([21.0, 3.0])
+    assert 0.005 < np.sqrt(np.mean(off**2)) < 0.15  # 5 cm RMS over a whole 12 s turn, roughly
+    assert np.max(np.abs(np.diff(off, axis=0))) < 0.01  # smooth: < 1 cm between pings
