@@ -165,7 +165,7 @@ class LineConfig:
     """
 
     blanking_m: float = 0.3
-    detect_k: float = 6.0
+    detect_k: float = 4.0
     min_strength: float = 30.0
     relative_strength: float = 0.3
     min_noise_sigma: float = 1.0
@@ -270,84 +270,146 @@ class BeamDetections:
 # --------------------------------------------------------------------------------------------
 
 
-def _check_ranges(ranges_m: NDArray[np.float64], n_samples: int) -> None:
-    if ranges_m.shape != (n_samples,):
-        raise ScanError(f"ranges_m has shape {ranges_m.shape}, expected ({n_samples},)")
-    if not np.all(np.isfinite(ranges_m)):
-        raise ScanError(f"ranges_m has non-finite values at samples "
-                        f"{np.flatnonzero(~np.isfinite(ranges_m))[:5].tolist()}")
-    if n_samples > 1 and not np.all(np.diff(ranges_m) > 0):
-        raise ScanError("ranges_m must increase strictly with the sample index")
-
-
 def _detect_rows(
     x: NDArray[np.uint8], ranges_m: NDArray[np.float64], cfg: LineConfig
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Detection of every row of ``x`` ``(n, S)``; one code path serves one ping and a scan."""
+    """Detection of every row of ``x`` ``(n, S)``; one code path serves one ping and a scan.
+
+    Written as few whole-array operations as possible: one ping (a 1-row call) must stay in the
+    tens of microseconds.
+    """
     n, s_all = x.shape
-    nan = np.full(n, np.nan)
+    rng_out = np.full(n, np.nan)
+    strength = np.full(n, np.nan)
     b0 = int(np.searchsorted(ranges_m, cfg.blanking_m))
     m = s_all - b0
-    if n == 0 or m < max(4, cfg.min_echo_samples + 1):
-        return nan, nan.copy(), nan.copy(), nan.copy()
+    k_run = cfg.min_echo_samples
+    if n == 0 or m < max(4, k_run + 1):
+        return rng_out, strength, np.full(n, np.nan), np.full(n, np.nan)
     xs = x[:, b0:]
     # One partition of the uint8 rows gives the median and both quartiles.
-    k_lo, k_hi = (m - 1) // 2, m // 2
-    q25, q75 = (m - 1) // 4, (3 * (m - 1)) // 4
-    part = np.partition(xs, sorted({q25, k_lo, k_hi, q75}), axis=1)
-    floor = 0.5 * (part[:, k_lo].astype(np.float64) + part[:, k_hi])
-    sigma = np.maximum(
-        (part[:, q75].astype(np.float64) - part[:, q25]) * _IQR_TO_SIGMA, cfg.min_noise_sigma
-    )
+    cols = [(m - 1) // 2, m // 2, (m - 1) // 4, (3 * (m - 1)) // 4]
+    pf = np.partition(xs, sorted(set(cols)), axis=1)[:, cols].astype(np.float64)
+    floor = 0.5 * (pf[:, 0] + pf[:, 1])
+    sigma = np.maximum((pf[:, 3] - pf[:, 2]) * _IQR_TO_SIGMA, cfg.min_noise_sigma)
     top = xs.max(axis=1).astype(np.float64)
-    thr = np.maximum(np.maximum(floor + cfg.detect_k * sigma, cfg.min_strength),
-                     floor + cfg.relative_strength * (top - floor))
+    thr = np.maximum(floor + cfg.detect_k * sigma, floor + cfg.relative_strength * (top - floor))
+    np.maximum(thr, cfg.min_strength, out=thr)
     above = xs > thr[:, None]
-    run = above[:, : m - cfg.min_echo_samples + 1].copy()
-    for k in range(1, cfg.min_echo_samples):
-        run &= above[:, k : m - cfg.min_echo_samples + 1 + k]
-    found = run.any(axis=1)
-    first = np.argmax(run, axis=1)  # first sample (relative to b0) of the first strong run
-    dr = float(ranges_m[-1] - ranges_m[0]) / max(s_all - 1, 1)
-    w_peak = max(cfg.min_echo_samples, int(math.ceil(cfg.peak_window_m / dr)))
+    n_run = m - k_run + 1
+    run = above[:, :n_run] & above[:, 1 : n_run + 1] if k_run > 1 else above[:, :n_run]
+    for k in range(2, k_run):
+        run &= above[:, k : n_run + k]
+    first_all = np.argmax(run, axis=1)  # first sample (from b0) of the first strong run
+    fi = np.flatnonzero(run[np.arange(n), first_all])
+    if fi.size == 0:
+        return rng_out, strength, floor, sigma
+    f = first_all[fi]
+    dr = float(ranges_m[-1] - ranges_m[0]) / (s_all - 1)
+    w_peak = max(k_run, int(math.ceil(cfg.peak_window_m / dr)))
     w_back = int(math.ceil(cfg.edge_search_m / dr)) + 1
     box = cfg.smooth_samples
     hs = box // 2
     span = w_back + w_peak
-    rows = np.arange(n)[:, None]
-    r_idx = np.arange(n)
     # Samples around the first strong run: w_back before it, w_peak from it, hs of margin.
-    pos = first[:, None] - w_back + np.arange(-hs, span + hs)
-    raw = xs[rows, np.clip(pos, 0, m - 1)].astype(np.float64)
-    # Box smoothing over about one pulse length tames the speckle before the edge is located.
-    cs = np.zeros((n, raw.shape[1] + 1))
-    np.cumsum(raw, axis=1, out=cs[:, 1:])
-    sm = (cs[:, box:] - cs[:, :-box]) / box  # sm[:, q] is centred on sample first − w_back + q
-    sm = sm[:, :span]
-    q = np.arange(span)
+    pos = f[:, None] + np.arange(-w_back - hs, w_peak + hs)
+    np.clip(pos, 0, m - 1, out=pos)
+    raw = xs[fi[:, None], pos]
+    # Box smoothing over about one pulse length tames the speckle before the edge is located:
+    # sm[:, q] is the mean of the box centred on sample f − w_back + q (from b0).
+    cs = np.zeros((fi.size, raw.shape[1] + 1))
+    np.cumsum(raw, axis=1, dtype=np.float64, out=cs[:, 1:])
+    sm = (cs[:, box : box + span] - cs[:, :span]) * (1.0 / box)
+    ri = np.arange(fi.size)
     ip = w_back + np.argmax(sm[:, w_back:], axis=1)
-    peak_sm = sm[r_idx, ip]
-    peak = raw[:, hs + w_back : hs + span].max(axis=1)
+    peak_sm = sm[ri, ip]
     drop = cfg.edge_drop_db * cfg.display_counts_per_db
-    level = np.maximum(peak_sm - drop, floor + 0.5 * (peak_sm - floor))
-    usable = (first[:, None] - w_back + q[None, :]) >= 0
-    below = (sm < level[:, None]) & (q[None, :] < ip[:, None]) & usable
-    has_below = below.any(axis=1)
-    j = span - 1 - np.argmax(below[:, ::-1], axis=1)
-    j = np.clip(j, 0, span - 2)
-    v0, v1 = sm[r_idx, j], sm[r_idx, j + 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.clip((level - v0) / (v1 - v0), 0.0, 1.0)
-    frac = np.where(np.isfinite(frac), frac, 0.0)
-    i0 = np.clip(first - w_back + j + b0, 0, s_all - 2)
-    edge = ranges_m[i0] + frac * (ranges_m[i0 + 1] - ranges_m[i0])
-    # Nothing below the level before the peak (the echo rises inside the blanked zone): the
+    level = np.maximum(peak_sm - drop, 0.5 * (floor[fi] + peak_sm))
+    # The leading edge: the last smoothed sample below the level before the peak, not before b0.
+    q = np.arange(span)
+    lo_q = np.maximum(w_back - f, 0)
+    below = (sm < level[:, None]) & (q < ip[:, None]) & (q >= lo_q[:, None])
+    jr = np.argmax(below[:, ::-1], axis=1)
+    has = below[ri, span - 1 - jr]
+    j = np.where(has, span - 1 - jr, lo_q)
+    v0, v1 = sm[ri, j], sm[ri, np.minimum(j + 1, span - 1)]
+    frac = np.where(has, (level - v0) / np.where(has, v1 - v0, 1.0), 0.0)
+    # No sample below the level before the peak (the echo rises inside the blanked zone): the
     # earliest usable sample is the edge.
-    earliest = np.clip(first - w_back + np.argmax(usable, axis=1) + b0, 0, s_all - 1)
-    edge = np.where(has_below, edge, ranges_m[earliest])
-    rng_out = np.where(found, edge, np.nan)
-    strength = np.where(found, peak, np.nan)
+    i0 = np.minimum(f - w_back + j + b0, s_all - 2)
+    rng_out[fi] = ranges_m[i0] + frac * (ranges_m[i0 + 1] - ranges_m[i0])
+    strength[fi] = raw[:, hs + w_back : hs + span].max(axis=1)
     return rng_out, strength, floor, sigma
+
+
+def _detect_one(
+    x: NDArray[np.uint8], ranges_m: NDArray[np.float64], cfg: LineConfig
+) -> tuple[float, float]:
+    """:func:`_detect_rows` for one ping, step for step, in scalars where the rows version uses
+    per-row arrays (a 1-row call of the rows version costs ~100 µs in call overheads alone).
+    Every value is computed by the same floating-point operations in the same order, so the two
+    agree exactly (``tests/test_lines.py`` checks it)."""
+    s_all = x.shape[0]
+    b0 = int(np.searchsorted(ranges_m, cfg.blanking_m))
+    m = s_all - b0
+    k_run = cfg.min_echo_samples
+    if m < max(4, k_run + 1):
+        return math.nan, math.nan
+    xs = x[b0:]
+    cols = [(m - 1) // 2, m // 2, (m - 1) // 4, (3 * (m - 1)) // 4]
+    part = np.partition(xs, sorted(set(cols)))
+    floor = 0.5 * (float(part[cols[0]]) + float(part[cols[1]]))
+    sigma = max((float(part[cols[3]]) - float(part[cols[2]])) * _IQR_TO_SIGMA,
+                cfg.min_noise_sigma)
+    top = float(xs.max())
+    thr = max(floor + cfg.detect_k * sigma, floor + cfg.relative_strength * (top - floor))
+    thr = max(thr, cfg.min_strength)
+    above = xs > thr
+    n_run = m - k_run + 1
+    run = above[:n_run] & above[1 : n_run + 1] if k_run > 1 else above[:n_run]
+    for k in range(2, k_run):
+        run &= above[k : n_run + k]
+    f = int(np.argmax(run))
+    if not run[f]:
+        return math.nan, math.nan
+    dr = float(ranges_m[-1] - ranges_m[0]) / (s_all - 1)
+    w_peak = max(k_run, int(math.ceil(cfg.peak_window_m / dr)))
+    w_back = int(math.ceil(cfg.edge_search_m / dr)) + 1
+    box = cfg.smooth_samples
+    hs = box // 2
+    span = w_back + w_peak
+    lo, hi = f - w_back - hs, f + w_peak + hs
+    raw = xs[lo:hi] if lo >= 0 and hi <= m else xs[np.clip(np.arange(lo, hi), 0, m - 1)]
+    cs = np.zeros(raw.shape[0] + 1)
+    np.cumsum(raw, dtype=np.float64, out=cs[1:])
+    sm = (cs[box : box + span] - cs[:span]) * (1.0 / box)
+    ip = w_back + int(np.argmax(sm[w_back:]))
+    peak_sm = float(sm[ip])
+    level = max(peak_sm - cfg.edge_drop_db * cfg.display_counts_per_db, 0.5 * (floor + peak_sm))
+    lo_q = max(w_back - f, 0)
+    below = np.flatnonzero(sm[lo_q:ip] < level)
+    if below.size:
+        j = lo_q + int(below[-1])
+        v0, v1 = float(sm[j]), float(sm[min(j + 1, span - 1)])
+        frac = (level - v0) / (v1 - v0)
+    else:
+        j, frac = lo_q, 0.0
+    i0 = min(f - w_back + j + b0, s_all - 2)
+    r0 = float(ranges_m[i0])
+    return r0 + frac * (float(ranges_m[i0 + 1]) - r0), float(raw[hs + w_back : hs + span].max())
+
+
+def _check_ranges(ranges_m: NDArray[np.float64], n_samples: int) -> None:
+    if ranges_m.shape != (n_samples,):
+        raise ScanError(f"ranges_m has shape {ranges_m.shape}, expected ({n_samples},)")
+    # Increasing is checked on the differences, which are NaN (and fail) for non-finite ranges.
+    if n_samples > 1 and not bool((ranges_m[1:] - ranges_m[:-1] > 0).all()) or not math.isfinite(
+        float(ranges_m[0]) if n_samples else 0.0
+    ):
+        raise ScanError(
+            f"ranges_m must be finite and strictly increasing; bad samples at "
+            f"{np.flatnonzero(~np.isfinite(ranges_m))[:5].tolist() or 'decreasing steps'}"
+        )
 
 
 def detect_ping(
@@ -355,7 +417,8 @@ def detect_ping(
 ) -> tuple[float, float]:
     """First strong return of one ping: ``(range_m, strength)``, both ``nan`` if none.
 
-    Streaming form of :func:`detect_scan` (same code, one row), for pings as they arrive.
+    Streaming form of :func:`detect_scan` (the same arithmetic, exactly the same result), for
+    pings as they arrive.
 
     Parameters
     ----------
@@ -375,8 +438,7 @@ def detect_ping(
     if x.dtype != np.uint8 or x.ndim != 1:
         raise ScanError(f"intensities must be a 1-D uint8 array, got {x.dtype} {x.shape}")
     _check_ranges(r, x.shape[0])
-    rng_m, strength, _, _ = _detect_rows(x[None, :], r, config)
-    return float(rng_m[0]), float(strength[0])
+    return _detect_one(x, r, config)
 
 
 def detect_scan(
