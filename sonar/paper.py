@@ -7,7 +7,8 @@ and 2 (acquire a turn) happen before this module: its input is one :class:`~sona
 The steps, as implemented here (each is a small public function named after the paper's step):
 
 Step 3: filtering (Eq. 5-6)
-    Keep the samples with intensity ``o > f_tr`` (strictly; ``f_tr = 220``), drop the others.
+    Keep the samples with intensity ``o > f_tr`` (strictly; ``f_tr = 220``), drop the others, and
+    (an addition) the near-field ring-down within ``min_range_m`` of the head.
 Step 4: orientation correction (Eq. 7-8)
     Rotate by the vehicle yaw ``ψ`` (an input: the autopilot's heading relative to the map) so that
     the data is map-aligned: ``p = R(ψ) p_body``. The paper rotates the bearings ``φ_i``; rotating
@@ -24,11 +25,24 @@ Step 7: cluster merging
     ``θ_j = atan2(μ_jy, μ_jx)``, lies in sector ``p``: ``θ_p1 ≤ θ_j < θ_p2``. The sectors are the
     cyclic intervals between consecutive ``sector_edges_deg``.
 Step 8: edges and corners (Eq. 11-13, Cases 1 and 2)
-    See :func:`step8_select_edge_points`, :func:`step8_case1_close_points` and
-    :func:`step8_case2_virtual_extension`.
+    Class centre ``η_p`` (Eq. 11); edge list ``E_p`` = the members seen within
+    ``edge_angle_threshold_deg`` of ``η_p``'s bearing (:func:`step8_select_edge_points` states
+    this reading); for every pair of classes whose edge-centre angles pass Eq. 13, Case 1 (the mean
+    of the points of ``E_p`` and ``E_q`` closer than ``corner_close_m``,
+    :func:`step8_case1_close_points`) or else Case 2 (the meeting point of both lists extended
+    from their midpoints, :func:`step8_case2_virtual_extension`). Because ``E_p`` keeps the part
+    of a wall seen around its centre, Case 1 needs a wall short enough to lie in that cone up to
+    the corner; in the paper's set-up both corners come from Case 2.
 Position
     Each corner ``c_k`` (yaw-corrected frame, relative to the vehicle) is matched to a map corner
     ``M_a(k)``; the vehicle is ``t = mean_k (M_a(k) − c_k)`` (:func:`position_from_corners`).
+
+Additions to the paper, each for a failure seen on simulated turns: the near-field ring-down
+is dropped in Step 3 (``min_range_m``); an edge list must span ``min_edge_span_m`` (a clutter
+blob is no edge); two edge lists that run parallel share no corner even when their centres pass
+Eq. 13 (one wall split over two sectors), and the corners they both make with a third wall are
+merged (``corner_merge_m``); a fix needs two corners (the paper's Section 1) whose implied
+positions agree, lie inside the pool and admit one place only.
 
 Reading of Fig. 8 (the figure is not in the text we have): three 120° sectors in the yaw-corrected
 frame, ``[−60°, 60°)`` ahead of the vehicle along +x (the "right" wall of the 25 m × 7 m pool seen
@@ -67,6 +81,12 @@ class PaperConfig:
     ----------
     threshold
         Step 3 ``f_tr``: keep samples with intensity strictly above it (paper: 220).
+    min_range_m
+        Step 3 addition: samples nearer than this are dropped. The transducer rings after the
+        pulse, saturating the first ~0.1 m of every ping above ``f_tr`` (thousands of points per
+        turn, the "white circle in the middle" of the paper's Fig. 4, which the paper reads as the
+        vehicle's place rather than data); left in, it forms a cluster at the vehicle whose points
+        swamp the class it is merged into. 0.5 m is where the ring-down has reached the noise floor.
     n_clusters
         Step 6 ``K`` (paper: 10).
     kmeans_seed
@@ -82,13 +102,18 @@ class PaperConfig:
     parallel_tolerance_deg
         Eq. 13 ``|θ_p − θ_q| ≠ 180° k`` with a tolerance: centre angles closer than this to a
         multiple of 180° count as parallel (no corner). Also applied to the edge directions.
-    min_edge_points
-        An edge list ``E_p`` with fewer points defines no edge.
+    min_edge_points, min_edge_span_m
+        An edge list ``E_p`` with fewer points, or spanning less than this along its direction,
+        defines no edge. The span test is an addition: the paper's premise is that edge points
+        "are located on a line", and a clutter blob (a fish, a few centimetres across) that
+        K-means gives a cluster of its own has no direction to extend in Case 2.
     corner_close_m
         Step 8 Case 1: points of ``E_p`` and ``E_q`` closer than this are "in the close neighbourhood".
     max_edge_length_m
         Step 8 Case 2: the virtual extension from each midpoint reaches at most this far (the pool's
         longest edge, 25 m).
+    corner_merge_m
+        Corners closer than this are one corner seen twice (see :func:`merge_duplicate_corners`).
     min_corners_for_fix
         Corners needed for a position. The paper (Section 1) needs "at least three edges or two
         corner points"; one corner of a rectangle is often unambiguous but a spurious one is not
@@ -98,9 +123,11 @@ class PaperConfig:
         corners; above it the corners are inconsistent and there is no fix. For two corners it is
         the error of their separation (the paper's own was 0.373 m).
     corner_sigma_case1_m, corner_sigma_case2_m
-        Isotropic standard deviation (m) given to a Case 1 / Case 2 corner. The paper gives none;
-        these are documented constants sized from the errors measured on the simulator and the
-        paper's own Table 2 errors (0.06-0.31 m), see :func:`run_paper_pipeline`.
+        Isotropic standard deviation (m) given to a Case 1 / Case 2 corner. The paper gives none.
+        Documented constants, from the paper's own Table 2 on real data (corner errors 0.06-0.31
+        m per coordinate, RMS 0.18 m) rather than from the simulator (RMS ~0.03 m, max 0.095 m
+        over 10 seeds), which is cleaner than a real pool: 0.15 m for Case 1 (its bias is bounded
+        by ``corner_close_m``), 0.2 m for Case 2 (an extrapolation).
     yaw_sigma_rad
         Standard deviation of the given yaw (an autopilot heading, not estimated here); it enters
         the fix covariance with its lever arm.
@@ -109,6 +136,7 @@ class PaperConfig:
     """
 
     threshold: int = 220
+    min_range_m: float = 0.5
     n_clusters: int = 10
     kmeans_seed: int = 0
     kmeans_n_init: int = 10
@@ -116,8 +144,10 @@ class PaperConfig:
     edge_angle_threshold_deg: float = 15.0
     parallel_tolerance_deg: float = 30.0
     min_edge_points: int = 10
+    min_edge_span_m: float = 0.5
     corner_close_m: float = 0.2
     max_edge_length_m: float = 25.0
+    corner_merge_m: float = 0.5
     min_corners_for_fix: int = 2
     max_corner_mismatch_m: float = 1.0
     corner_sigma_case1_m: float = 0.15
@@ -148,6 +178,8 @@ class PaperConfig:
         positive = {
             "edge_angle_threshold_deg": self.edge_angle_threshold_deg,
             "corner_close_m": self.corner_close_m,
+            "min_edge_span_m": self.min_edge_span_m,
+            "corner_merge_m": self.corner_merge_m,
             "max_edge_length_m": self.max_edge_length_m,
             "max_corner_mismatch_m": self.max_corner_mismatch_m,
             "corner_sigma_case1_m": self.corner_sigma_case1_m,
@@ -161,6 +193,8 @@ class PaperConfig:
             raise ValueError(
                 f"parallel_tolerance_deg must be in (0, 90), got {self.parallel_tolerance_deg!r}"
             )
+        if not (math.isfinite(self.min_range_m) and self.min_range_m >= 0):
+            raise ValueError(f"min_range_m must be >= 0, got {self.min_range_m!r}")
         if not (math.isfinite(self.yaw_sigma_rad) and self.yaw_sigma_rad >= 0):
             raise ValueError(f"yaw_sigma_rad must be >= 0, got {self.yaw_sigma_rad!r}")
         if self.min_edge_points < 2 or self.min_corners_for_fix < 1:
@@ -208,14 +242,15 @@ class EdgeClass:
 class PaperCorner:
     """A Step 8 corner (yaw-corrected frame, m, relative to the vehicle).
 
-    ``case`` is 1 (mean of close points) or 2 (meeting of virtual extensions); ``classes`` the two
-    indices into :attr:`PaperResult.classes`; ``n_points`` the points averaged (Case 1) or the
-    points of both edge lists (Case 2).
+    ``case`` is 1 (mean of close points) or 2 (meeting of virtual extensions); ``classes`` the
+    indices into :attr:`PaperResult.classes` of the edges that meet there (more than two when
+    duplicates were merged, see :func:`merge_duplicate_corners`); ``n_points`` the points averaged
+    (Case 1) or the points of both edge lists (Case 2).
     """
 
     xy_m: NDArray[np.float64]
     case: int
-    classes: tuple[int, int]
+    classes: tuple[int, ...]
     n_points: int
     t_ns: int = 0
 
@@ -280,12 +315,18 @@ class PaperResult:
 # Steps 3-5
 
 
-def step3_filter(intensities: NDArray[np.uint8], threshold: int) -> NDArray[np.bool_]:
+def step3_filter(
+    intensities: NDArray[np.uint8], threshold: int, first_sample: int = 0
+) -> NDArray[np.bool_]:
     """Step 3: filtering (Eq. 5-6): the mask of samples kept, ``o_ir > f_tr``.
 
     Eq. 6 keeps ``|o| > f_tr`` and zeroes ``|o| < f_tr``; a sample equal to ``f_tr`` is dropped.
+    Samples before ``first_sample`` (the transducer's near-field ring-down, see
+    :attr:`PaperConfig.min_range_m`) are dropped too.
     """
-    return np.asarray(intensities, dtype=np.int64) > threshold
+    keep = np.asarray(intensities, dtype=np.int64) > threshold
+    keep[:, :first_sample] = False
+    return keep
 
 
 def step4_orientation_correction(
@@ -428,6 +469,16 @@ def edge_midpoint_and_direction(
     return mid, vt[0]
 
 
+def edge_span_m(edge_m: NDArray[np.float64]) -> float:
+    """Extent (m) of an edge list along its direction (max − min of the projections)."""
+    e = np.asarray(edge_m, dtype=np.float64).reshape(-1, 2)
+    if len(e) < 2:
+        return 0.0
+    mid, u = edge_midpoint_and_direction(e)
+    s = (e - mid) @ u
+    return float(s.max() - s.min())
+
+
 def step8_case2_virtual_extension(
     edge_p_m: NDArray[np.float64],
     edge_q_m: NDArray[np.float64],
@@ -453,6 +504,38 @@ def step8_case2_virtual_extension(
     if abs(s) > max_edge_length_m or abs(t) > max_edge_length_m:
         return None
     return np.asarray(mp + s * up, dtype=np.float64)
+
+
+def merge_duplicate_corners(corners: list[PaperCorner], merge_m: float) -> list[PaperCorner]:
+    """One corner for each group of corners closer than ``merge_m`` to each other (an addition).
+
+    When one wall is split over two sectors, both halves meet the next wall at the same corner;
+    the group's mean replaces them (case 1 if any member is case 1), so that the position step
+    does not try to match one corner twice. Groups are the connected components of the
+    ``distance < merge_m`` graph.
+    """
+    if len(corners) < 2:
+        return list(corners)
+    xy = np.array([c.xy_m for c in corners])
+    group = list(range(len(corners)))
+    for a, b in itertools.combinations(range(len(corners)), 2):
+        if np.linalg.norm(xy[a] - xy[b]) < merge_m:
+            ga, gb = group[a], group[b]
+            group = [ga if g == gb else g for g in group]
+    out: list[PaperCorner] = []
+    for g in dict.fromkeys(group):
+        members = [c for c, k in zip(corners, group, strict=True) if k == g]
+        if len(members) == 1:
+            out.append(members[0])
+            continue
+        out.append(PaperCorner(
+            xy_m=np.mean([c.xy_m for c in members], axis=0),
+            case=min(c.case for c in members),
+            classes=tuple(sorted({i for c in members for i in c.classes})),
+            n_points=sum(c.n_points for c in members),
+            t_ns=int(round(np.mean([c.t_ns for c in members]))),
+        ))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,7 +682,8 @@ def run_paper_pipeline(
     if scan.n_pings == 0:
         return _empty_result(np.zeros((0, 2)), np.zeros((0, 2)), "the scan has no pings")
 
-    keep = step3_filter(scan.intensities, config.threshold)  # Step 3
+    first = int(np.searchsorted(scan.ranges_m(c_s), config.min_range_m))
+    keep = step3_filter(scan.intensities, config.threshold, first)  # Step 3
     body, ping_index = step5_real_coordinates(scan, keep, mount, c_s)  # Step 5
     pts = step4_orientation_correction(body, yaw_rad)  # Step 4 (same rotation, on points)
     n_distinct = len(np.unique(np.round(pts, 9), axis=0)) if len(pts) else 0
@@ -638,10 +722,14 @@ def run_paper_pipeline(
             )
         )
 
-    usable = [i for i, k in enumerate(classes) if k.n_edge_points >= config.min_edge_points]
+    usable: list[int] = []
     for i, k in enumerate(classes):
-        if i not in usable:
+        if k.n_edge_points < config.min_edge_points:
             notes.append(f"class {i} (sector {k.sector}) has {k.n_edge_points} edge points")
+        elif (span := edge_span_m(k.edge_m)) < config.min_edge_span_m:
+            notes.append(f"class {i} (sector {k.sector}): edge spans {span:.2f} m only")
+        else:
+            usable.append(i)
 
     tol = math.radians(config.parallel_tolerance_deg)
     corners: list[PaperCorner] = []
@@ -671,6 +759,7 @@ def run_paper_pipeline(
         corners.append(PaperCorner(xy2, 2, (i, j), p.n_edge_points + q.n_edge_points,
                                    _mean_t_ns(scan, t_used)))
 
+    corners = merge_duplicate_corners(corners, config.corner_merge_m)
     corners_m = np.array([c.xy_m for c in corners]).reshape(-1, 2)
     sigmas = np.array([config.corner_sigma_case1_m if c.case == 1 else config.corner_sigma_case2_m
                        for c in corners])

@@ -18,8 +18,11 @@ import pytest
 from sonar.geometry import SonarMount, range_settings, rotation, sample_ranges_m
 from sonar.paper import (
     PaperConfig,
+    PaperCorner,
     PaperResult,
+    edge_span_m,
     locate_vehicle,
+    merge_duplicate_corners,
     position_from_corners,
     run_paper_pipeline,
     step3_filter,
@@ -36,6 +39,7 @@ from sonar.paper import (
 )
 from sonar.poolmap import PoolMap
 from sonar.scan import Scan
+from sonar.sim import SonarSimConfig, SonarSimulator, static_trajectory
 
 POOL = PoolMap.rectangle(25, 7)
 TRUTH_XY = np.array([21.0, 3.0])
@@ -83,6 +87,11 @@ def nearest_error(corners_m: np.ndarray, target: np.ndarray) -> float:
 def test_step3_keeps_strictly_above_threshold() -> None:
     o = np.array([[0, 219, 220, 221, 255]], dtype=np.uint8)
     assert step3_filter(o, 220).tolist() == [[False, False, False, True, True]]
+
+
+def test_step3_drops_the_near_field() -> None:
+    o = np.full((2, 6), 255, dtype=np.uint8)
+    assert step3_filter(o, 220, first_sample=2).tolist() == [[False] * 2 + [True] * 4] * 2
 
 
 def test_step4_rotates_by_yaw() -> None:
@@ -208,6 +217,24 @@ def test_step8_case2_meeting_of_virtual_extensions() -> None:
     assert step8_case2_virtual_extension(e_p, e_p + [1.0, 0.0], 25.0, tol) is None
 
 
+def test_edge_span_and_duplicate_corners() -> None:
+    line = np.column_stack([np.linspace(0.0, 3.0, 31), np.full(31, 2.0)])
+    assert edge_span_m(line) == pytest.approx(3.0)
+    blob = np.random.default_rng(0).normal(scale=0.02, size=(50, 2)) + [1.0, -1.0]
+    assert edge_span_m(blob) < 0.15 and edge_span_m(line[:1]) == 0.0
+    corners = [
+        PaperCorner(np.array([4.0, 4.0]), 2, (0, 2), 100, 10),
+        PaperCorner(np.array([4.0, -3.0]), 2, (0, 1), 100, 20),
+        PaperCorner(np.array([4.2, 4.0]), 1, (1, 2), 50, 30),
+    ]
+    merged = merge_duplicate_corners(corners, 0.5)
+    assert len(merged) == 2
+    np.testing.assert_allclose(merged[0].xy_m, [4.1, 4.0])
+    assert (merged[0].case, merged[0].classes, merged[0].n_points) == (1, (0, 1, 2), 150)
+    assert merged[1] is corners[1]
+    assert len(merge_duplicate_corners(corners, 0.1)) == 3
+
+
 # ---------------------------------------------------------------------------------- position
 
 
@@ -309,6 +336,47 @@ def test_deterministic_for_a_seed() -> None:
     assert np.array_equal(a.labels, b.labels) and np.array_equal(a.corners_m, b.corners_m)
 
 
+# ---------------------------------------------------------------------------------- simulator
+
+# On the simulator (speckle, beam width, echo tails, multipath, clutter, ring-down) over seeds
+# 0-9 at yaw 0 and 30° the worst corner coordinate was 0.095 m off and the worst position 0.036 m
+# (echo tails put the wall points a few cm outward). Tolerances: 0.15 m per corner coordinate,
+# half the paper's own worst (0.31 m); 0.10 m on the position (the paper's was 0.31 m).
+SIM_CORNER_TOL_M = 0.15
+SIM_POSITION_TOL_M = 0.10
+
+
+def sim_scan(xy: tuple[float, float], yaw_rad: float, seed: int,
+             mount: SonarMount = SonarMount()) -> Scan:  # noqa: B008 (frozen)
+    sim = SonarSimulator(POOL, SonarSimConfig(range_m=5.0), mount, rng=np.random.default_rng(seed))
+    return sim.turn(static_trajectory(xy[0], xy[1], yaw_rad))
+
+
+@pytest.mark.parametrize(
+    ("yaw_deg", "mount_yaw_deg", "seed"), [(0.0, 0.0, 0), (0.0, 0.0, 1), (30.0, 90.0, 2)]
+)
+def test_simulated_paper_setup(yaw_deg: float, mount_yaw_deg: float, seed: int) -> None:
+    yaw, mount = math.radians(yaw_deg), SonarMount(mount_yaw_deg=mount_yaw_deg)
+    res = run_paper_pipeline(sim_scan((21.0, 3.0), yaw, seed, mount), mount, POOL, yaw)
+    assert res.reason == "" and len(res.corners) == 2
+    for truth in (TOP_RIGHT, BOTTOM_RIGHT):
+        k = int(np.argmin(np.linalg.norm(res.corners_m - truth, axis=1)))
+        assert np.all(np.abs(res.corners_m[k] - truth) < SIM_CORNER_TOL_M)
+    assert res.vehicle_xy_m is not None
+    assert np.linalg.norm(res.vehicle_xy_m - TRUTH_XY) < SIM_POSITION_TOL_M
+    assert res.extraction.fix is not None and res.extraction.fix.best is not None
+
+
+def test_simulated_ring_down_is_dropped() -> None:
+    scan = sim_scan((21.0, 3.0), 0.0, 3)
+    raw = run_paper_pipeline(scan, SonarMount(), POOL, 0.0, PaperConfig(min_range_m=0.0))
+    near = np.linalg.norm(raw.points_m, axis=1) < 0.5
+    assert near.sum() > 1000  # the transducer's ring-down: most of the points above 220
+    res = run_paper_pipeline(scan, SonarMount(), POOL, 0.0)
+    assert np.linalg.norm(res.points_m, axis=1).min() >= 0.5
+    assert len(res.points_m) == (~near).sum()
+
+
 # ---------------------------------------------------------------------------------- bad input
 
 
@@ -355,6 +423,26 @@ def test_one_corner_only_is_not_enough_by_default() -> None:
     res = run_paper_pipeline(hand_scan(big, (21.0, 3.0), 0.0), SonarMount(), big, 0.0)
     _assert_no_fix(res, "1 corner(s) found, 2 needed")
     assert nearest_error(res.corners_m, BOTTOM_RIGHT) < HAND_TOL_M
+
+
+def test_clutter_blob_is_no_edge() -> None:
+    # Mid-pool, only the two long walls in range: no corner is visible. A compact bright blob
+    # 1 m ahead (a fish: 17 beams × 6 samples, ~0.27 m across) gets a class of its own; extended
+    # virtually (Case 2) it "meets" both long walls and the two fake corners fit the map's right
+    # corners: a fix 13.7 m off when the span test is disabled.
+    xy, yaw = (10.34, 3.94), math.radians(-154.7)
+    scan = hand_scan(POOL, xy, yaw)
+    p = rotation(yaw).T @ np.array([1.0, 0.0])  # body frame
+    head = int(round(float(SonarMount().head_angle_grad(math.atan2(p[1], p[0])))))
+    i = int(np.searchsorted(scan.ranges_m(), float(np.hypot(*p))))
+    inten = scan.intensities.copy()
+    for da in range(-8, 9):
+        inten[(head + da) % 400, i - 3 : i + 3] = 250
+    blob = Scan(scan.t_ns, scan.angle_grad, inten, scan.sample_period_ticks)
+    res = run_paper_pipeline(blob, SonarMount(), POOL, yaw)
+    _assert_no_fix(res, "edge spans 0.2")
+    off = run_paper_pipeline(blob, SonarMount(), POOL, yaw, PaperConfig(min_edge_span_m=1e-4))
+    assert off.vehicle_xy_m is not None and np.linalg.norm(off.vehicle_xy_m - xy) > 10.0
 
 
 def test_everything_above_threshold_gives_no_fix() -> None:
