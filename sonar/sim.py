@@ -27,7 +27,8 @@ with ``G`` the gain of ``gain_setting``. ``P`` is the sum of
 
        dP = L · w_h(φ) · w_v(β) · Δβ · g(θ) · (1 m / r)² · 10^(−2 α r / 10)
 
-   ``w_v`` is the Gaussian vertical pattern, ``θ`` the 3-D incidence angle on the wall
+   ``w_v(β) = exp(−(β − tilt)²/2σ_v²)`` is the vertical pattern (elevations positive down, axis
+   tilted by ``tilt_deg``), ``θ`` the 3-D incidence angle on the wall
    (``cos θ = cos i_h · cos β``, ``i_h`` the horizontal incidence from the ray cast), ``α`` the
    absorption of fresh water, and ``g`` the backscatter per unit solid angle::
 
@@ -46,19 +47,24 @@ with ``G`` the gain of ``gain_setting``. ``P`` is the sum of
    - via the surface and via the floor: the wall seen from the head's image in the surface
      (depth ``−z_h``) and in the floor (``2 D − z_h``), with power reflection losses;
    - wall to wall: the sub-ray reflected specularly at its first hit and cast again; the second
-     wall's echo arrives at the horizontal path length ``d₁ + d₂``.
+     wall's echo arrives at the horizontal path length ``d₁ + d₂``;
+   - the wall–surface and wall–floor junctions: right-angle dihedrals that retro-reflect in the
+     vertical plane, a mirror-like echo at ``√(d² + h²)`` on beams near normal incidence
+     (``_edge_deposits``), 0.12 m behind a wall 4 m away with the head 1 m from both planes.
    Each ghost path's strength fluctuates from ping to ping by ``multipath_jitter_db`` (moving
    surface, imperfect specular reflection).
 4. **Clutter**: a few suspended blobs per turn (particles, fish): point targets with ``1/r⁴``
    spreading, log-normal strength, a few centimetres of range extent, fixed in the map frame for
    the duration of one sweep.
-5. **Near-field ring-down** of the transducer, in counts: 255 up to ``ring_saturated_m``, then
-   ``255 exp(−(r − ring_saturated_m) / ring_decay_m)``, with a per-sample jitter.
+5. **Near-field ring-down** of the transducer, in counts: ``255 exp(−(r − r_sat) / ring_decay_m)``
+   with a per-sample jitter, above full scale (so saturated) inside ``r_sat = ring_saturated_m``.
 6. **Receiver noise**: exponentially distributed power whose mean displays as ``noise_floor_u8``.
 
 Pulse and sampling
 ------------------
-Powers 1–4 are deposited on a fine range grid (``FINE`` cells per sample) at their exact slant
+Ranges are true geometric slant ranges; with ``water_speed_of_sound_m_s`` set, an echo from true
+range ``r`` is displayed at ``r · c_assumed / c_true`` (the device converts time with the assumed
+speed). Powers 1–4 are deposited on a fine range grid (``FINE`` cells per sample) at their exact slant
 ranges. The diffuse part is given complex circular Gaussian amplitudes (fully developed speckle,
 ``|a|²`` exponential), convolved with the transmit pulse (a boxcar of ``c · td / 2`` in range: an
 echo from range ``r`` fills ``[r, r + c td/2)``), squared and averaged over each sample period; the
@@ -68,15 +74,32 @@ true range.
 
 Constants
 ---------
-The ring-down (saturation to 0.07 m, 0.15 m decay, ±3.5 dB jitter) and the noise floor were measured
-on the real pool recording ``pool-sector-5m.bin`` (mean and spread of every sample index over its
-505 pings; gain 0, 5 m). Its saturation ends nearer (0.07 m) than the often-quoted 0.2 m; the
-profile falls below 100 at 0.21 m and to the noise floor by about 0.5 m. The display scale
-(50 dB over 0..255, about 5 counts per dB) matches the spread of the real noise and floor returns
-under exponential speckle. Echo levels were set so that a wall at normal incidence saturates at
-3–5 m, echoes fall below 200 beyond about 70° of incidence, floor and surface returns sit mostly at
-60–180 and ghosts mostly in the 150–220 band the paper reports. The Ping360's internal gain law is not
-published; the gain steps are an assumption.
+The ring-down (saturated to 0.07 m, then ``exp(−Δr / 0.15 m)`` in counts, ±3.5 dB jitter) was fitted
+to the real pool recording ``pool-sector-5m.bin`` (mean and spread of every sample index over its
+pings at 222 ticks; gain 0, 5 m): 255 ± 0.3 at 0.02 m, 227 at 0.085 m, 99 at 0.21 m, 53 at 0.31 m,
+23 at 0.46 m, i.e. saturation ends nearer than the often-quoted 0.2 m. The display scale (50 dB over
+0..255, about 5 counts per dB) is consistent with the spread of the real noise and floor returns
+under exponential speckle. The noise floor (mean power at 15 counts: samples median 7, 95th
+percentile 39) sits a little above the real recording's (median 0–10, 95th percentile 10–50).
+Echo levels are judgement, not measurement, set for these defaults (5 m, gain 0, head 1 m below
+the surface in 2 m of water; medians of the peak over 40 pings):
+
+==========  =====  =====  =====  =====
+incidence   2 m    3 m    4 m    4.8 m
+==========  =====  =====  =====  =====
+0°          255    255    255    255
+10°         255    254    240    222
+30°         255    239    224    208
+45°         251    228    211    194
+70°         207    185    172    157
+==========  =====  =====  =====  =====
+
+Floor returns (medians 40–60, 95th percentile below 90 at 1.5–3.5 m) are moderate. In the paper's
+set-up, beyond the direct echo's vertical tail and the junction echo (``√(d² + 1 m²) + 4 cm``) the
+brightest ghost sample of a beam has median 165 and 90th percentile 190 (94 and 151 without
+multipath), and about 0.1 % of those samples at or above 150 exceed 220: the 150–220 band the paper
+reports. The junction echoes themselves reach 200–230 on near-normal beams.
+The Ping360's internal gain law is not published; the gain steps are an assumption.
 """
 
 from __future__ import annotations
@@ -252,7 +275,8 @@ class SonarSimConfig:
     multipath
         Whether ghost paths (images, wall mirrors, junction echoes) are rendered.
     multipath_jitter_db
-        σ of the per-ping log-normal fluctuation of every ghost path (dB).
+        σ of the per-ping log-normal fluctuation of every ghost path (dB); 5 dB because a bounce
+        off a rippled surface at 750 kHz (λ = 2 mm) fades like a Rayleigh channel (5.6 dB).
     speckle
         Whether diffuse echoes get Rayleigh speckle (False: expected powers, for debugging).
     clutter_blobs_per_turn
@@ -294,7 +318,7 @@ class SonarSimConfig:
     edge_surface_loss_db: float = 7.5
     edge_floor_loss_db: float = 9.5
     multipath: bool = True
-    multipath_jitter_db: float = 3.0
+    multipath_jitter_db: float = 5.0
     speckle: bool = True
     clutter_blobs_per_turn: float = 4.0
     clutter_level_db: float = -12.0
