@@ -1,4 +1,4 @@
-"""Typed ping-protocol messages for the Ping360, and ``device_data`` → :class:`~sonar.ping.Ping` (pure).
+"""Typed ping-protocol messages for the Ping360, and ``device_data`` → ``Ping`` (pure).
 
 Every message is a frozen dataclass whose fields are the wire fields, named and ordered as in the
 protocol definition (PROTOCOLS.md §1.2), in device units: ``angle`` in gradians (0..399),
@@ -8,9 +8,11 @@ class has ``MESSAGE_ID``, ``pack()`` (payload bytes), ``encode(src, dst)`` (whol
 
 Layouts come from brping
 ------------------------
-Message ids, struct formats and field order are taken from ``brping.definitions`` (bluerobotics-ping)
-at import time, not retyped: each class's dataclass fields are checked against brping's
-``field_names`` and its struct is ``'<' + format`` (import fails loudly if they ever disagree).
+Message ids, struct formats and field order are taken from ``brping.definitions``
+(bluerobotics-ping) at import time, not retyped: each class's dataclass fields are checked against
+brping's ``field_names`` and its struct is ``'<' + format`` (import fails loudly if they disagree).
+Importing ``brping.definitions`` runs ``brping/__init__``, which imports ``serial`` and ``socket``;
+nothing here uses them (this module still does no I/O).
 Where we deviate from brping, and why:
 
 - We read the per-family tables ``payload_dict_common`` and ``payload_dict_ping360`` rather than
@@ -80,7 +82,9 @@ class _Message:
         for name, limit in zip(layout.fields, layout.limits, strict=True):
             value = getattr(self, name)
             if not isinstance(value, int) or not 0 <= value <= limit:
-                raise ProtocolError(f"{layout.name}.{name} = {value!r} is not an integer in 0..{limit}")
+                raise ProtocolError(
+                    f"{layout.name}.{name} = {value!r} is not an integer in 0..{limit}"
+                )
         room = MAX_PAYLOAD_LENGTH - layout.static_length
         where = f"{layout.name}.{layout.tail_field}"
         if layout.tail_kind == "vector":

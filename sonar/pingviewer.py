@@ -32,7 +32,8 @@ Damage handling
 - The file ends inside a record: every complete record before the cut is kept, ``truncated`` is
   true and ``message`` says where.
 - A record whose length fields or timestamp are not plausible: the reader searches for the next
-  ``u32 24`` + ``hh:mm:ss.zzz`` timestamp and goes on (``counts.resyncs``, ``counts.skipped_bytes``).
+  ``u32 24`` + ``hh:mm:ss.zzz`` timestamp and goes on (``counts.resyncs``,
+  ``counts.skipped_bytes``).
 - A record that is not exactly one clean frame, a profile with a bad payload or an angle ≥ 400 grad:
   counted in :class:`LogCounts` and described in ``problems``; never a crash, never a bad ping.
 
@@ -287,7 +288,8 @@ def _parse_header(buf: bytes, name: str) -> PingViewerHeader:
         version = _u32(buf, pos)
         pos += 4
         if version not in SUPPORTED_VERSIONS:
-            raise _Bad(f"unsupported log version {version} (supported: {sorted(SUPPORTED_VERSIONS)})")
+            supported = sorted(SUPPORTED_VERSIONS)
+            raise _Bad(f"unsupported log version {version} (supported: {supported})")
         strings: list[str] = []
         for what in ("git hash", "build date", "tag", "OS name", "OS version"):
             text, pos = _qstring(buf, pos, _MAX_HEADER_STRING_BYTES, f"header {what}")
@@ -314,6 +316,16 @@ def _timestamp_ns(text: str) -> int:
         raise _Bad(f"timestamp {text!r} is not hh:mm:ss.zzz")
     hours, minutes, seconds, millis = (int(g) for g in match.groups())
     return ((hours * 60 + minutes) * 60 + seconds) * _NS_PER_S + millis * 1_000_000
+
+
+def _plausible_next(buf: bytes, pos: int) -> bool:
+    """Whether a record can start at ``pos``: the end of the file, a record start, or (with fewer
+    bytes left than a record header) the beginning of one."""
+    if pos >= len(buf):
+        return pos == len(buf)
+    if len(buf) - pos >= 4 + _TIMESTAMP_BYTES:
+        return _RECORD_START_RE.match(buf, pos) is not None
+    return b"\x00\x00\x00\x18".startswith(buf[pos : pos + 4])
 
 
 def _describe_bad_record(frame: bytes, parser: PacketParser, pending: int) -> str:
@@ -368,7 +380,21 @@ def parse_pingviewer(data: bytes, name: str = "<bytes>") -> PingViewerLog:
                 raise _Bad(f"timestamp length {0 if raw_ts is None else len(raw_ts)} is not 24")
             timestamp = raw_ts.decode("utf-16-be", errors="replace")
             t_clock_ns = _timestamp_ns(timestamp)
-            frame, pos_next = _blob(buf, pos_frame, _MAX_RECORD_BYTES, "record data")
+            raw_frame, pos_next = _blob(buf, pos_frame, _MAX_RECORD_BYTES, "record data")
+            frame = raw_frame or b""
+            parser = PacketParser(max_payload_length=MAX_PAYLOAD_LENGTH)
+            packets = parser.feed(frame)
+            pending = parser.buffered
+            packets += parser.flush()  # a cut frame must not hide a whole one after it
+            clean = len(packets) == 1 and parser.garbage_bytes == 0 and pending == 0
+            # A damaged length field would merge or split records (and give their pings the
+            # wrong time): unless the record is one checksum-verified frame, the next record
+            # must start right after it.
+            if not clean and not _plausible_next(buf, pos_next):
+                raise _Bad(
+                    f"record data length {len(frame)} is implausible: no record starts at byte "
+                    f"{pos_next}"
+                )
         except _Short as exc:
             truncated = True
             message = (
@@ -392,7 +418,6 @@ def parse_pingviewer(data: bytes, name: str = "<bytes>") -> PingViewerLog:
             pos = skip_to
             continue
         pos = pos_next
-        frame = frame or b""
 
         t_ns = t_clock_ns + day_offset_ns
         if last_t_ns is not None and t_ns < last_t_ns - _DAY_NS // 2:
@@ -406,11 +431,7 @@ def parse_pingviewer(data: bytes, name: str = "<bytes>") -> PingViewerLog:
             t0_ns = t_ns
         records.append(LogRecord(index, start, timestamp, t_ns, frame))
 
-        parser = PacketParser(max_payload_length=MAX_PAYLOAD_LENGTH)
-        packets = parser.feed(frame)
-        pending = parser.buffered
-        packets += parser.flush()  # a cut frame must not hide a whole one after it
-        if not (len(packets) == 1 and parser.garbage_bytes == 0 and pending == 0):
+        if not clean:
             n["bad_records"] += 1
             why = _describe_bad_record(frame, parser, pending)
             problem(f"record {index} at byte {start}: {why}")
@@ -425,7 +446,10 @@ def parse_pingviewer(data: bytes, name: str = "<bytes>") -> PingViewerLog:
                 msg = cast(DeviceData | AutoDeviceData, decode(packet))
                 if msg.angle >= GRAD_PER_TURN:
                     n["bad_angles"] += 1
-                    problem(f"record {index} at byte {start}: head angle {msg.angle} grad ≥ 400")
+                    problem(
+                        f"record {index} at byte {start}: head angle {msg.angle} grad is outside "
+                        "0..399"
+                    )
                     continue
                 pings.append(to_ping(msg, t_ns - t0_ns))
             except (ProtocolError, ScanError) as exc:

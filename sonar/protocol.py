@@ -80,7 +80,8 @@ class Packet:
     payload
         Payload bytes (``payload_length`` of them); decode with :func:`sonar.messages.decode`.
     src_device_id, dst_device_id
-        Header device ids (u8; 0 on every Ping360 seen so far).
+        Header device ids (u8). The spec says "populate 0", but the Ping360 in the recordings
+        sends ``src_device_id`` 2 and ``dst_device_id`` 0; nothing here depends on them.
     """
 
     message_id: int
