@@ -675,16 +675,35 @@ def run_paper_pipeline(
     agree (:func:`position_from_corners`) and exactly one distinct candidate position; otherwise
     ``vehicle_xy_m`` is None and ``reason`` says why. Nothing here raises on bad data.
     """
-    c_s = config.speed_of_sound_m_s
     if not math.isfinite(yaw_rad):
         return _empty_result(np.zeros((0, 2)), np.zeros((0, 2)),
                              f"yaw_rad is not finite: {yaw_rad!r}")
     if scan.n_pings == 0:
         return _empty_result(np.zeros((0, 2)), np.zeros((0, 2)), "the scan has no pings")
+    body, ping_index = paper_points(scan, mount, config)
+    return paper_features(scan, body, ping_index, pool, yaw_rad, config)
 
+
+def paper_points(
+    scan: Scan, mount: SonarMount, config: PaperConfig = PaperConfig()  # noqa: B008 (frozen)
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """Steps 3 and 5 (threshold, real coordinates): the kept samples in the body frame and their
+    ping index. Row by row, so it can run as each ping arrives."""
+    c_s = config.speed_of_sound_m_s
     first = int(np.searchsorted(scan.ranges_m(c_s), config.min_range_m))
     keep = step3_filter(scan.intensities, config.threshold, first)  # Step 3
-    body, ping_index = step5_real_coordinates(scan, keep, mount, c_s)  # Step 5
+    return step5_real_coordinates(scan, keep, mount, c_s)  # Step 5
+
+
+def paper_features(
+    scan: Scan,
+    body: NDArray[np.float64],
+    ping_index: NDArray[np.intp],
+    pool: PoolMap,
+    yaw_rad: float,
+    config: PaperConfig = PaperConfig(),  # noqa: B008 (frozen)
+) -> PaperResult:
+    """Steps 4 and 6-8 and the position, on the body-frame points of :func:`paper_points`."""
     pts = step4_orientation_correction(body, yaw_rad)  # Step 4 (same rotation, on points)
     n_distinct = len(np.unique(np.round(pts, 9), axis=0)) if len(pts) else 0
     if n_distinct < config.n_clusters:
