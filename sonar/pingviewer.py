@@ -33,16 +33,20 @@ Damage handling
   true and ``message`` says where.
 - A record whose length fields or timestamp are not plausible: the reader searches for the next
   ``u32 24`` + ``hh:mm:ss.zzz`` timestamp and goes on (``counts.resyncs``,
-  ``counts.skipped_bytes``).
+  ``counts.skipped_bytes``). A record counts as plausible if its data is one checksum-verified
+  frame, or if the next record (or the end of the file) starts right after it; without that
+  check a damaged length field would merge records and stamp their pings with one time.
 - A record that is not exactly one clean frame, a profile with a bad payload or an angle ≥ 400 grad:
   counted in :class:`LogCounts` and described in ``problems``; never a crash, never a bad ping.
 
 Time
 ----
-``hh:mm:ss.zzz`` is the time of the link's clock (elapsed time since the connection in these
-recordings; older Ping Viewer builds wrote the time of day). It is converted to ns and unwrapped
-over midnight (a step back of more than 12 h adds 24 h). :meth:`PingViewerLog.pings` stamps pings
-relative to the first record.
+``hh:mm:ss.zzz`` is the time of the link's clock: elapsed time since the connection in these
+recordings, while the ``filelink.cpp`` version I read writes ``QTime::currentTime()``, the time of
+day. It is converted to ns and unwrapped over midnight (a step back of more than 12 h adds 24 h).
+:meth:`PingViewerLog.pings` stamps pings relative to the first record. A timestamp digit damaged
+into another digit cannot be recognised; it is only counted (``time_reversals``) when it makes the
+time run backwards.
 """
 
 from __future__ import annotations

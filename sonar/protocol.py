@@ -33,7 +33,10 @@ bytes of a corrupt frame are searched again for ``BR``; a valid frame embedded i
 *corrupt* frame will be reported (a valid outer frame is consumed whole, so its payload is never
 searched). A false start whose claimed length is plausible holds back the frames after it until
 ``payload_length + 10`` bytes have arrived (at most ~2 kB with the default bound); at the end of a
-file, :meth:`PacketParser.flush` resolves it.
+file, :meth:`PacketParser.flush` resolves it. A false start passes the 16-bit checksum by chance
+about once in 65536; such a frame is returned, and a good frame it overlaps is lost. Framing alone
+cannot tell them apart (hypothesis built one: ``BR 00 00`` just before a frame whose id equals the
+impostor's byte sum), so callers must still validate what they decode.
 
 :func:`decode_frame` is the strict counterpart for one complete frame: it raises
 :class:`~sonar.errors.ProtocolError` / :class:`~sonar.errors.ChecksumError`.
