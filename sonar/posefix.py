@@ -517,7 +517,7 @@ class _Solver:
             u = int(np.argmin(dist))
             if dist[u] > self.cfg.corner_gate_m:
                 continue
-            if c.walls:
+            if c.walls[k]:
                 segs = {int(wall_seg[j]) for j in c.walls[k]}
                 if -1 in segs or segs != set(self.map_corner_walls[u]):
                     continue  # a corner must join the walls its two body walls matched
