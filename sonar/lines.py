@@ -72,7 +72,7 @@ from numpy.typing import NDArray
 
 from sonar.errors import ScanError
 from sonar.features import CornerFeature, Extraction, WallFeature
-from sonar.geometry import DEFAULT_SPEED_OF_SOUND_M_S, SonarMount, wrap_angle
+from sonar.geometry import DEFAULT_SPEED_OF_SOUND_M_S, SonarMount
 from sonar.posefix import PoseFixConfig, pose_fix
 from sonar.scan import Scan
 
@@ -487,9 +487,10 @@ def fit_line_tls(points_m: NDArray[np.float64], min_sigma_m: float = 0.0) -> tup
 
 def _tls(p: NDArray[np.float64]) -> _Fit:
     n = p.shape[0]
-    c = p.mean(axis=0)
+    c = p.sum(axis=0) / n
     q = p - c
-    sxx, syy, sxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
+    m = q.T @ q
+    sxx, syy, sxy = float(m[0, 0]), float(m[1, 1]), float(m[0, 1])
     theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
     alpha = theta + 0.5 * math.pi
     ca, sa = math.cos(alpha), math.sin(alpha)
@@ -500,7 +501,7 @@ def _tls(p: NDArray[np.float64]) -> _Fit:
     half_tr, disc = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
     lam_min, lam_max = max(half_tr - disc, 0.0), half_tr + disc
     sigma2 = lam_min / max(n - 2, 1)
-    return _Fit(float(wrap_angle(alpha)), d, c, sigma2, lam_max, n)
+    return _Fit(math.remainder(alpha, 2.0 * math.pi), d, c, sigma2, lam_max, n)
 
 
 def _wall_cov(f: _Fit, min_sigma_m: float) -> NDArray[np.float64]:
@@ -592,11 +593,11 @@ def _split_on_gaps(
 
 
 def _same_line(a: _Fit, b: _Fit, cfg: LineConfig) -> bool:
-    da = abs(float(wrap_angle(a.normal_rad - b.normal_rad)))
+    da = abs(math.remainder(a.normal_rad - b.normal_rad, 2.0 * math.pi))
     if da < cfg.merge_angle_rad and abs(a.distance_m - b.distance_m) < cfg.merge_distance_m:
         return True
     # Lines through the origin: (d, α) and (−d, α + π) are the same line.
-    da_flip = abs(float(wrap_angle(a.normal_rad - b.normal_rad - math.pi)))
+    da_flip = abs(math.remainder(a.normal_rad - b.normal_rad - math.pi, 2.0 * math.pi))
     return bool(da_flip < cfg.merge_angle_rad and a.distance_m + b.distance_m < cfg.merge_distance_m)
 
 
@@ -623,17 +624,15 @@ def _wall_feature(
     f = seg.fit
     u = np.array([-math.sin(f.normal_rad), math.cos(f.normal_rad)])
     s = (pts[seg.idx] - f.centroid) @ u
-    foot = f.centroid - (float(f.centroid @ _normal(f.normal_rad)) - f.distance_m) * _normal(
-        f.normal_rad
-    )
-    ends = np.stack([foot + s.min() * u, foot + s.max() * u])
+    # The TLS line passes through the centroid: the extreme inliers projected onto the line.
+    ends = f.centroid + np.array([[s.min()], [s.max()]]) * u
     return WallFeature(
         distance_m=f.distance_m,
         normal_rad=f.normal_rad,
         cov=_wall_cov(f, cfg.min_sigma_m),
         endpoints_m=ends,
         n_points=int(seg.idx.shape[0]),
-        t_ns=int(round(float(np.mean(t_ns[seg.idx])))),
+        t_ns=int(round(float(t_ns[seg.idx].sum()) / seg.idx.shape[0])),
     )
 
 
@@ -663,10 +662,13 @@ def corner_jacobian(d1: float, a1: float, d2: float, a2: float) -> NDArray[np.fl
     p = intersect_walls(d1, a1, d2, a2)
     if p is None:
         raise ValueError(f"parallel walls have no intersection: α1={a1!r}, α2={a2!r}")
-    a_inv = np.linalg.inv(np.array([[math.cos(a1), math.sin(a1)], [math.cos(a2), math.sin(a2)]]))
-    t1 = -math.sin(a1) * p[0] + math.cos(a1) * p[1]
-    t2 = -math.sin(a2) * p[0] + math.cos(a2) * p[1]
-    return np.column_stack([a_inv[:, 0], -a_inv[:, 0] * t1, a_inv[:, 1], -a_inv[:, 1] * t2])
+    c1, s1, c2, s2 = math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2)
+    det = c1 * s2 - s1 * c2
+    inv0, inv1 = (s2 / det, -c2 / det), (-s1 / det, c1 / det)  # columns of A⁻¹
+    t1 = -s1 * p[0] + c1 * p[1]
+    t2 = -s2 * p[0] + c2 * p[1]
+    return np.array([[inv0[0], -inv0[0] * t1, inv1[0], -inv1[0] * t2],
+                     [inv0[1], -inv0[1] * t1, inv1[1], -inv1[1] * t2]])
 
 
 def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
@@ -674,7 +676,7 @@ def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
     for a in range(len(walls)):
         for b in range(a + 1, len(walls)):
             wa, wb = walls[a], walls[b]
-            ang = abs(float(wrap_angle(wa.normal_rad - wb.normal_rad)))
+            ang = abs(math.remainder(wa.normal_rad - wb.normal_rad, 2.0 * math.pi))
             if not cfg.min_corner_angle_rad <= ang <= math.pi - cfg.min_corner_angle_rad:
                 continue
             p = intersect_walls(wa.distance_m, wa.normal_rad, wb.distance_m, wb.normal_rad)

@@ -48,6 +48,7 @@ Solution
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,9 +175,12 @@ def _map_lines(pool: PoolMap) -> list[_MapLine]:
 
 
 def _finite_pd(c: NDArray[np.float64]) -> bool:
-    if c.shape != (2, 2) or not np.all(np.isfinite(c)):
+    if c.shape != (2, 2):
         return False
-    return bool(c[0, 0] > 0 and c[1, 1] > 0 and np.linalg.det(c) > 0)
+    a, b, e, d = (float(v) for v in c.ravel())
+    # Finite (NaN fails every comparison), symmetric and positive definite.
+    return (math.isfinite(a + b + e + d) and a > 0 and d > 0 and abs(b - e) <= 1e-9 * (a + d)
+            and a * d - b * e > 0)
 
 
 def _body_features(ext: Extraction) -> tuple[_BodyWalls, _BodyCorners, list[str]]:
@@ -297,16 +301,26 @@ def pose_fix(
 
     solver = _Solver(pool, walls, corners, extraction.points_m, config)
     seeds = solver.seeds()
+    # Solve the seeds that explain the most features first, and stop at the first level that
+    # gives a valid pose: a pose explaining fewer features pays ``unmatched_penalty`` for each
+    # and cannot come within ``ambiguity_chi2`` of it.
+    counts = solver.n_explained(seeds)
     solved: list[_Solved] = []
-    for s in seeds:
-        h = solver.solve(s)
-        if h is not None:
-            solved = _add_unique(solved, h, config)
+    for level in sorted(set(counts), reverse=True):
+        for s, n in zip(seeds, counts, strict=True):
+            if n == level and not any(_close(s, h.pose, config) for h in solved):
+                h = solver.solve(s)
+                if h is not None:
+                    solved = _add_unique(solved, h, config)
+        if solved:
+            break
     # The pool's symmetric images of every good hypothesis fit as well: make sure they are solved.
     if solved:
         floor = min(h.cost for h in solved)
         for h in [h for h in solved if h.cost <= floor + config.ambiguity_chi2]:
             for twin in _symmetric_poses(pool, h.pose):
+                if any(_close(twin, g.pose, config) for g in solved):
+                    continue
                 g = solver.solve(twin)
                 if g is not None:
                     solved = _add_unique(solved, g, config)
@@ -374,8 +388,8 @@ def _hypothesis(h: _Solved, walls: _BodyWalls, corners: _BodyCorners,
 def _symmetric_poses(pool: PoolMap, pose: NDArray[np.float64]) -> list[NDArray[np.float64]]:
     out = []
     for theta, c in pool.symmetries:
-        if abs(theta) < 1e-9 and np.allclose(c, 0.0, atol=1e-9):
-            continue
+        if abs(theta) < 1e-9 and abs(c[0]) < 1e-9 and abs(c[1]) < 1e-9:
+            continue  # the identity
         t = rotation(theta) @ pose[:2] + c
         out.append(np.array([t[0], t[1], float(wrap_angle(pose[2] + theta))]))
     return out
@@ -398,21 +412,82 @@ def _add_unique(hs: list[_Solved], h: _Solved, cfg: PoseFixConfig) -> list[_Solv
     return hs
 
 
+@dataclass(frozen=True, eq=False)
+class _MapArrays:
+    """The map's lines and convex corners as arrays, computed once per map."""
+
+    lines: list[_MapLine]
+    n_out: NDArray[np.float64]
+    e: NDArray[np.float64]
+    phi: NDArray[np.float64]
+    p0u: NDArray[np.float64]
+    u: NDArray[np.float64]
+    length_m: NDArray[np.float64]
+    segment: NDArray[np.intp]
+    corners_xy: NDArray[np.float64]
+    corner_index: NDArray[np.intp]
+    corner_walls: list[frozenset[int]]
+
+
+# Keyed by the (immutable) map object itself; an entry goes when its map does.
+_MAP_CACHE: weakref.WeakKeyDictionary[PoolMap, _MapArrays] = weakref.WeakKeyDictionary()
+
+
+def _map_arrays(pool: PoolMap) -> _MapArrays:
+    cached = _MAP_CACHE.get(pool)
+    if cached is not None:
+        return cached
+    ls = _map_lines(pool)
+    conv = [c for c in pool.corners if c.convex]
+    out = _MapArrays(
+        lines=ls,
+        n_out=np.array([lm.n_out for lm in ls]).reshape(-1, 2),
+        e=np.array([lm.e for lm in ls], dtype=np.float64),
+        phi=np.array([lm.phi for lm in ls], dtype=np.float64),
+        p0u=np.array([float(lm.p0 @ lm.u) for lm in ls], dtype=np.float64),
+        u=np.array([lm.u for lm in ls]).reshape(-1, 2),
+        length_m=np.array([lm.length_m for lm in ls], dtype=np.float64),
+        segment=np.array([lm.segment for lm in ls], dtype=np.intp),
+        corners_xy=np.array([c.xy_m for c in conv], dtype=np.float64).reshape(-1, 2),
+        corner_index=np.array([c.index for c in conv], dtype=np.intp),
+        corner_walls=[frozenset(c.walls) for c in conv],
+    )
+    _MAP_CACHE[pool] = out
+    return out
+
+
+def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Wrap to [−π, π) (array form, cheaper than ``wrap_angle`` on the hot path)."""
+    return np.asarray(np.remainder(a + math.pi, 2.0 * math.pi) - math.pi, dtype=np.float64)
+
+
 class _Solver:
-    """Hypothesis seeding, association and Gauss–Newton for one extraction and one map."""
+    """Hypothesis seeding, association and Gauss–Newton for one extraction and one map.
+
+    The map lines are held as arrays (``N`` outward normals, ``E`` offsets, ``PHI`` angles,
+    segment origin, direction and length) so that associating every body wall with every line is
+    a handful of array operations.
+    """
 
     def __init__(self, pool: PoolMap, walls: _BodyWalls, corners: _BodyCorners,
                  points_m: NDArray[np.float64], cfg: PoseFixConfig) -> None:
         self.pool, self.walls, self.corners, self.cfg = pool, walls, corners, cfg
-        self.lines = _map_lines(pool)
-        self.n_walls = len(pool.walls)
+        m = _map_arrays(pool)
+        self.lines = m.lines
+        self.N, self.E, self.PHI, self.P0U, self.U, self.LEN, self.SEG = (
+            m.n_out, m.e, m.phi, m.p0u, m.u, m.length_m, m.segment)
+        self.map_corners, self.map_corner_index, self.map_corner_walls = (
+            m.corners_xy, m.corner_index, m.corner_walls)
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-        self.points = pts[np.all(np.isfinite(pts), axis=1)]
-        conv = [c for c in pool.corners if c.convex]
-        self.map_corners = np.array([c.xy_m for c in conv]).reshape(-1, 2)
-        self.map_corner_index = np.array([c.index for c in conv], dtype=np.intp)
-        self.map_corner_walls = [frozenset(c.walls) for c in conv]
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        keep = r > 1e-6
+        self.point_r = r[keep]
+        self.point_bearing = np.arctan2(pts[keep, 1], pts[keep, 0])
         self.wall_sig = np.sqrt(np.maximum(walls.cov[:, [0, 1], [0, 1]], 0.0)).reshape(-1, 2)
+        self.gate_d = cfg.gate_distance_m + 3.0 * self.wall_sig[:, 0]
+        self.gate_a = cfg.gate_angle_rad + 3.0 * self.wall_sig[:, 1]
+        self.indep = np.array([not w for w in corners.walls], dtype=bool)
         self.rejected = {"outside the pool": 0, "echoes behind map walls": 0,
                          "under-determined match": 0}
 
@@ -422,28 +497,32 @@ class _Solver:
     # -- seeding ------------------------------------------------------------------------------
 
     def seeds(self) -> list[NDArray[np.float64]]:
+        """Closed-form poses from wall pairs and corner pairs, inside the pool, one per pose."""
         w, cfg = self.walls, self.cfg
         out: list[NDArray[np.float64]] = []
         sin_min = math.sin(cfg.min_pair_angle_rad)
         for i in range(len(w.d)):
-            for j in range(len(w.d)):
-                if i == j or abs(math.sin(w.a[i] - w.a[j])) < sin_min:
+            for j in range(i + 1, len(w.d)):
+                if abs(math.sin(w.a[i] - w.a[j])) < sin_min:
                     continue
                 tol = cfg.pair_angle_tol_rad + 3.0 * math.hypot(self.wall_sig[i, 1],
                                                                 self.wall_sig[j, 1])
-                for lm in self.lines:
-                    psi = float(wrap_angle(lm.phi - w.a[i]))
-                    for lk in self.lines:
-                        if lk.segment == lm.segment:
-                            continue
-                        if abs(float(wrap_angle(lk.phi - psi - w.a[j]))) > tol:
-                            continue
-                        nn = np.array([lm.n_out, lk.n_out])
-                        if abs(np.linalg.det(nn)) < 1e-9:
-                            continue
-                        t = np.linalg.solve(nn, np.array([lm.e - w.d[i], lk.e - w.d[j]]))
-                        out.append(np.array([t[0], t[1], psi]))
-        c, mc = self.corners.xy, self.map_corners
+                # Line m takes wall i (fixing ψ), line k must then face wall j.
+                psi = _wrap(self.PHI - w.a[i])  # (L,)
+                mis = np.abs(_wrap(self.PHI[None, :] - psi[:, None] - w.a[j]))  # (L_m, L_k)
+                mm, kk = np.nonzero((mis <= tol) & (self.SEG[:, None] != self.SEG[None, :]))
+                for m, k in zip(mm.tolist(), kk.tolist(), strict=True):
+                    nn = np.array([self.N[m], self.N[k]])
+                    det = nn[0, 0] * nn[1, 1] - nn[0, 1] * nn[1, 0]
+                    if abs(det) < 1e-9:
+                        continue
+                    b0, b1 = self.E[m] - w.d[i], self.E[k] - w.d[j]
+                    tx = (b0 * nn[1, 1] - b1 * nn[0, 1]) / det
+                    ty = (b1 * nn[0, 0] - b0 * nn[1, 0]) / det
+                    out.append(np.array([tx, ty, psi[m]]))
+        # Corners derived from two walls give the poses of those walls again: only independent
+        # corners (the paper's pipeline) seed.
+        c, mc = self.corners.xy[self.indep], self.map_corners
         for a in range(len(c)):
             for b in range(len(c)):
                 if a == b:
@@ -459,50 +538,63 @@ class _Solver:
                         vm = mc[v] - mc[u]
                         if abs(math.hypot(vm[0], vm[1]) - db) > cfg.corner_pair_tol_m:
                             continue
-                        psi = math.atan2(vm[1], vm[0]) - math.atan2(vb[1], vb[0])
-                        t = mc[u] - rotation(psi) @ c[a]
-                        out.append(np.array([t[0], t[1], float(wrap_angle(psi))]))
-        # Inside the pool only, then one seed per distinct pose.
-        if out:
-            arr = np.array(out)
-            arr = arr[self.pool.contains(arr[:, :2])]
-            uniq: list[NDArray[np.float64]] = []
-            for s in arr:
-                if not any(_close(s, q, cfg) for q in uniq):
-                    uniq.append(s)
-            out = uniq
-        return out
+                        psi_c = math.atan2(vm[1], vm[0]) - math.atan2(vb[1], vb[0])
+                        t = mc[u] - rotation(psi_c) @ c[a]
+                        out.append(np.array([t[0], t[1], float(wrap_angle(psi_c))]))
+        if not out:
+            return out
+        arr = np.array(out)
+        arr = arr[self.pool.contains(arr[:, :2])]
+        uniq: list[NDArray[np.float64]] = []
+        for s in arr:
+            if not any(_close(s, q, cfg) for q in uniq):
+                uniq.append(s)
+        return uniq
+
+    def n_explained(self, poses: list[NDArray[np.float64]]) -> list[int]:
+        """Walls and independent corners that associate at each pose (cheap pre-ranking)."""
+        if not poses:
+            return []
+        arr = np.array(poses)
+        n = np.count_nonzero(self._associate_many(arr) >= 0, axis=1)
+        if np.any(self.indep):
+            for k, p in enumerate(arr):
+                corners = self._associate_corners(p, self._segments(self._associate(p)))
+                n[k] += int(np.count_nonzero((corners >= 0) & self.indep))
+        return [int(v) for v in n]
 
     # -- association --------------------------------------------------------------------------
 
     def _associate(self, pose: NDArray[np.float64]) -> NDArray[np.intp]:
-        """Map line (position in ``self.lines``) per body wall, −1 when none is inside the gates."""
+        """Map line (index into ``self.lines``) per body wall, −1 when none is inside the gates."""
+        return self._associate_many(pose[None, :])[0]
+
+    def _associate_many(self, poses: NDArray[np.float64]) -> NDArray[np.intp]:
+        """:meth:`_associate` for ``P`` poses at once, ``(P, B)``: distance and angle gates, the
+        vehicle in front of the line, and the wall's observed extent overlapping the segment."""
         w, cfg = self.walls, self.cfg
-        t, psi = pose[:2], pose[2]
-        r = rotation(psi)
-        out = np.full(len(w.d), -1, dtype=np.intp)
-        best = np.full(len(w.d), np.inf)
-        ends_map = w.ends @ r.T + t  # (B, 2, 2)
-        for k, lm in enumerate(self.lines):
-            d_hat = lm.e - float(lm.n_out @ t)
-            if d_hat <= 0:
-                continue
-            a_hat = lm.phi - psi
-            dd = w.d - d_hat
-            da = np.asarray(wrap_angle(w.a - a_hat))
-            gd = cfg.gate_distance_m + 3.0 * self.wall_sig[:, 0]
-            ga = cfg.gate_angle_rad + 3.0 * self.wall_sig[:, 1]
-            score = (dd / gd) ** 2 + (da / ga) ** 2
-            s = (ends_map - lm.p0) @ lm.u  # (B, 2) positions along the segment
-            lo, hi = s.min(axis=1), s.max(axis=1)
-            overlap = np.minimum(hi, lm.length_m + cfg.extent_margin_m) - np.maximum(
-                lo, -cfg.extent_margin_m
-            )
-            ok_ext = overlap >= cfg.min_extent_overlap * np.maximum(hi - lo, 1e-3)
-            ok = (np.abs(dd) < gd) & (np.abs(da) < ga) & ok_ext & (score < best)
-            out[ok] = k
-            best[ok] = score[ok]
-        return out
+        n_p, n_b = poses.shape[0], len(w.d)
+        if n_b == 0:
+            return np.zeros((n_p, 0), dtype=np.intp)
+        t, psi = poses[:, :2], poses[:, 2]
+        d_hat = self.E[None, :] - t @ self.N.T  # (P, L)
+        dd = w.d[None, :, None] - d_hat[:, None, :]  # (P, B, L)
+        da = _wrap(w.a[None, :, None] - (self.PHI[None, None, :] - psi[:, None, None]))
+        gd, ga = self.gate_d[None, :, None], self.gate_a[None, :, None]
+        c, s = np.cos(psi), np.sin(psi)
+        ex, ey = w.ends[None, :, :, 0], w.ends[None, :, :, 1]  # (1, B, 2)
+        mx = t[:, None, None, 0] + c[:, None, None] * ex - s[:, None, None] * ey  # (P, B, 2)
+        my = t[:, None, None, 1] + s[:, None, None] * ex + c[:, None, None] * ey
+        pos = (mx[..., None] * self.U[:, 0] + my[..., None] * self.U[:, 1]) - self.P0U  # (P,B,2,L)
+        lo, hi = pos.min(axis=2), pos.max(axis=2)
+        overlap = np.minimum(hi, self.LEN + cfg.extent_margin_m) - np.maximum(
+            lo, -cfg.extent_margin_m)
+        ok = ((np.abs(dd) < gd) & (np.abs(da) < ga) & (d_hat[:, None, :] > 0)
+              & (overlap >= cfg.min_extent_overlap * np.maximum(hi - lo, 1e-3)))
+        score = np.where(ok, (dd / gd) ** 2 + (da / ga) ** 2, np.inf)
+        best = np.argmin(score, axis=2)  # (P, B)
+        found = np.isfinite(np.take_along_axis(score, best[..., None], axis=2)[..., 0])
+        return np.where(found, best, -1).astype(np.intp)
 
     def _associate_corners(self, pose: NDArray[np.float64],
                            wall_seg: NDArray[np.intp]) -> NDArray[np.intp]:
@@ -511,11 +603,13 @@ class _Solver:
         out = np.full(len(c.xy), -1, dtype=np.intp)
         if len(c.xy) == 0 or len(self.map_corners) == 0:
             return out
-        pred = (self.map_corners - pose[:2]) @ rotation(pose[2])  # R(ψ)ᵀ (m − t), rows
+        pred = (self.map_corners - pose[:2]) @ rotation(float(pose[2]))  # rows R(ψ)ᵀ (m − t)
+        diff = pred[None, :, :] - c.xy[:, None, :]
+        dist = np.hypot(diff[..., 0], diff[..., 1])  # (C, M)
+        near = np.argmin(dist, axis=1)
         for k in range(len(c.xy)):
-            dist = np.hypot(*(pred - c.xy[k]).T)
-            u = int(np.argmin(dist))
-            if dist[u] > self.cfg.corner_gate_m:
+            u = int(near[k])
+            if dist[k, u] > self.cfg.corner_gate_m:
                 continue
             if c.walls[k]:
                 segs = {int(wall_seg[j]) for j in c.walls[k]}
@@ -529,37 +623,43 @@ class _Solver:
     def _gauss_newton(
         self, pose: NDArray[np.float64], lines: NDArray[np.intp], corners: NDArray[np.intp]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float] | None:
+        """Weighted Gauss–Newton on ``(x, y, ψ)``. The wall model is linear in the pose (its
+        Jacobian is constant), so with walls alone one step lands on the minimum."""
         w, c = self.walls, self.corners
-        x = pose.copy()
-        use_c = [k for k in range(len(c.xy)) if corners[k] >= 0 and not c.walls[k]]
-        use_w = [k for k in range(len(w.d)) if lines[k] >= 0]
-        info = np.zeros((3, 3))
+        kw = np.flatnonzero(lines >= 0)
+        li = lines[kw]
+        n_w, e_w, phi_w = self.N[li], self.E[li], self.PHI[li]
+        ww, d_w, a_w = w.w[kw], w.d[kw], w.a[kw]
+        h_w = np.zeros((len(kw), 2, 3))
+        h_w[:, 0, :2] = -n_w
+        h_w[:, 1, 2] = -1.0
+        htw_w = np.einsum("kij,kil->kjl", h_w, ww)
+        info_w = np.einsum("kjl,klm->jm", htw_w, h_w)
+        kc = np.flatnonzero((corners >= 0) & self.indep)
+        m_c = self.map_corners[corners[kc]]
+        z_c, wc = c.xy[kc], c.w[kc]
+        x = pose.astype(np.float64).copy()
+        info = info_w
         chi2 = math.inf
         converged = False
         for it in range(self.cfg.gn_iterations + 1):
-            info = np.zeros((3, 3))
-            grad = np.zeros(3)
-            chi2 = 0.0
-            for k in use_w:
-                lm = self.lines[int(lines[k])]
-                r = np.array([w.d[k] - (lm.e - float(lm.n_out @ x[:2])),
-                              float(wrap_angle(w.a[k] - (lm.phi - x[2])))])
-                h = np.array([[-lm.n_out[0], -lm.n_out[1], 0.0], [0.0, 0.0, -1.0]])
-                hw = h.T @ w.w[k]
-                info += hw @ h
-                grad += hw @ r
-                chi2 += float(r @ w.w[k] @ r)
-            cs, sn = math.cos(x[2]), math.sin(x[2])
-            rt = np.array([[cs, sn], [-sn, cs]])
-            drt = np.array([[-sn, cs], [-cs, -sn]])
-            for k in use_c:
-                m = self.map_corners[int(corners[k])]
-                r = c.xy[k] - rt @ (m - x[:2])
-                h = np.column_stack([-rt, drt @ (m - x[:2])])
-                hw = h.T @ c.w[k]
-                info += hw @ h
-                grad += hw @ r
-                chi2 += float(r @ c.w[k] @ r)
+            r_w = np.stack([d_w - (e_w - n_w @ x[:2]), _wrap(a_w - (phi_w - x[2]))], axis=1)
+            grad = np.einsum("kjl,kl->j", htw_w, r_w)
+            chi2 = float(np.einsum("ki,kij,kj->", r_w, ww, r_w))
+            info = info_w
+            if len(kc):
+                cs, sn = math.cos(x[2]), math.sin(x[2])
+                rt = np.array([[cs, sn], [-sn, cs]])
+                drt = np.array([[-sn, cs], [-cs, -sn]])
+                q = m_c - x[:2]
+                r_c = z_c - q @ rt.T
+                h_c = np.zeros((len(kc), 2, 3))
+                h_c[:, :, :2] = -rt
+                h_c[:, :, 2] = q @ drt.T
+                htw_c = np.einsum("kij,kil->kjl", h_c, wc)
+                info = info_w + np.einsum("kjl,klm->jm", htw_c, h_c)
+                grad = grad + np.einsum("kjl,kl->j", htw_c, r_c)
+                chi2 += float(np.einsum("ki,kij,kj->", r_c, wc, r_c))
             if converged or it == self.cfg.gn_iterations:
                 break
             try:
@@ -567,9 +667,9 @@ class _Solver:
             except np.linalg.LinAlgError:
                 return None
             x = x + step
-            x[2] = float(wrap_angle(x[2]))
-            # One more pass evaluates the information and χ² at the converged pose.
-            converged = bool(np.max(np.abs(step)) < 1e-10)
+            x[2] = float(_wrap(np.array(x[2])))
+            # One more pass evaluates χ² (and the information) at the converged pose.
+            converged = bool(np.max(np.abs(step)) < 1e-10) or len(kc) == 0
         ev = np.linalg.eigvalsh(info)
         if not np.all(np.isfinite(ev)) or ev[0] <= 1e-12 * max(ev[-1], 1e-300):
             return None
@@ -610,15 +710,14 @@ class _Solver:
         if behind > cfg.max_free_space_violations:
             self.rejected["echoes behind map walls"] += 1
             return None
-        indep = [k for k in range(len(self.corners.xy)) if not self.corners.walls[k]]
-        n_unmatched = int(np.count_nonzero(lines < 0)) + sum(1 for k in indep if corners[k] < 0)
+        n_unmatched = int(np.count_nonzero(lines < 0)
+                          + np.count_nonzero((corners < 0) & self.indep))
         cost = chi2 + cfg.unmatched_penalty * n_unmatched + cfg.unexplained_echo_cost * unexplained
         map_corner = np.where(corners >= 0, self.map_corner_index[np.maximum(corners, 0)], -1)
         return _Solved(pose, cov, chi2, cost, seg, map_corner.astype(np.intp))
 
     def _segments(self, lines: NDArray[np.intp]) -> NDArray[np.intp]:
-        return np.array([self.lines[int(k)].segment if k >= 0 else -1 for k in lines],
-                        dtype=np.intp)
+        return np.where(lines >= 0, self.SEG[np.maximum(lines, 0)], -1).astype(np.intp)
 
     def _determined(self, lines: NDArray[np.intp], corners: NDArray[np.intp]) -> bool:
         a = self.walls.a[lines >= 0]
@@ -632,16 +731,11 @@ class _Solver:
         hit by ``free_space_tol_m`` means a wall that should have been seen was not; nearer (or
         no hit) means the map does not explain it (clutter, or a wrong pose).
         """
-        p = self.points
-        if len(p) == 0:
+        r = self.point_r
+        if len(r) == 0:
             return 0.0, 0
-        r = np.hypot(p[:, 0], p[:, 1])
-        keep = r > 1e-6
-        if not np.any(keep):
-            return 0.0, 0
-        p, r = p[keep], r[keep]
-        bearing = pose[2] + np.arctan2(p[:, 1], p[:, 0])
-        r_map, _, _ = self.pool.raycast(pose[:2], bearing, float(r.max()) + 1.0)
+        r_map, _, _ = self.pool.raycast(pose[:2], pose[2] + self.point_bearing,
+                                        float(r.max()) + 1.0)
         tol = self.cfg.free_space_tol_m
         behind = r > r_map + tol
         unexplained = np.count_nonzero(~(np.abs(r - r_map) <= tol))
