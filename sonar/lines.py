@@ -50,8 +50,9 @@ Corners
 Two walls whose normals differ by at least ``min_corner_angle_rad`` (and by at most 180° minus it)
 meet at ``p = A⁻¹ (d1, d2)``, ``A = [n(α1); n(α2)]``. The intersection is kept as a corner when it
 lies at an end of both walls' observed extents (within ``corner_extension_m`` beyond it, since a
-corner is often beyond the sonar's range: in the paper's set-up both are at ≥ 5 m with a 5 m range)
-and each wall lies on the vehicle's side of the other (a convex corner seen from inside). Its
+corner is often beyond the sonar's range: in the paper's set-up both are at ≥ 5 m with a 5 m range,
+and at most ``corner_end_fraction`` of a wall's inliers beyond it) and each wall lies on the
+vehicle's side of the other (a convex corner seen from inside). Its
 covariance comes from the Jacobian of ``p`` in ``(d1, α1, d2, α2)``::
 
     ∂p/∂d_k = A⁻¹ e_k,      ∂p/∂α_k = −A⁻¹ e_k (t(α_k)·p)
@@ -156,9 +157,9 @@ class LineConfig:
         Smallest angle between two walls that makes a corner.
     corner_extension_m
         How far beyond a wall's observed end its corner may lie (m).
-    corner_end_tolerance_m
-        How far inside a wall's observed extent the corner may lie (m); farther in, the two lines
-        cross rather than meet.
+    corner_end_fraction
+        Largest fraction of a wall's inliers that may lie beyond its corner (stray points past a
+        corner are tolerated; lines that cross mid-way do not make a corner).
 
     seed
         Seed of the default RNG when ``extract_features`` gets none (results are reproducible).
@@ -189,7 +190,7 @@ class LineConfig:
     min_sigma_m: float = 0.003
     min_corner_angle_rad: float = math.radians(30.0)
     corner_extension_m: float = 2.5
-    corner_end_tolerance_m: float = 0.5
+    corner_end_fraction: float = 0.1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -213,7 +214,6 @@ class LineConfig:
             "merge_angle_rad": self.merge_angle_rad,
             "merge_distance_m": self.merge_distance_m,
             "corner_extension_m": self.corner_extension_m,
-            "corner_end_tolerance_m": self.corner_end_tolerance_m,
         }
         for name, v in positive.items():
             if not (math.isfinite(v) and v > 0):
@@ -224,6 +224,9 @@ class LineConfig:
         if not 0.0 <= self.relative_strength < 1.0:
             raise ValueError(f"LineConfig.relative_strength must be in [0, 1), got "
                              f"{self.relative_strength!r}")
+        if not 0.0 <= self.corner_end_fraction < 0.5:
+            raise ValueError(f"LineConfig.corner_end_fraction must be in [0, 0.5), got "
+                             f"{self.corner_end_fraction!r}")
         if not 0.0 < self.min_corner_angle_rad < math.pi / 2:
             raise ValueError(f"LineConfig.min_corner_angle_rad must be in (0, π/2), got "
                              f"{self.min_corner_angle_rad!r}")
@@ -671,7 +674,10 @@ def corner_jacobian(d1: float, a1: float, d2: float, a2: float) -> NDArray[np.fl
                      [inv0[1], -inv0[1] * t1, inv1[1], -inv1[1] * t2]])
 
 
-def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
+def _corners(walls: list[WallFeature], along: list[NDArray[np.float64]],
+             centroids: list[NDArray[np.float64]], cfg: LineConfig) -> list[CornerFeature]:
+    """Corners of every pair of walls; ``along`` holds each wall's sorted inlier positions
+    ``p·t(α)`` along the line and ``centroids`` its inlier centroid."""
     out: list[CornerFeature] = []
     for a in range(len(walls)):
         for b in range(a + 1, len(walls)):
@@ -680,10 +686,11 @@ def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
             if not cfg.min_corner_angle_rad <= ang <= math.pi - cfg.min_corner_angle_rad:
                 continue
             p = intersect_walls(wa.distance_m, wa.normal_rad, wb.distance_m, wb.normal_rad)
-            if p is None or not (_at_an_end(p, wa, cfg) and _at_an_end(p, wb, cfg)):
+            if p is None or not (_at_an_end(p, wa, along[a], cfg)
+                                 and _at_an_end(p, wb, along[b], cfg)):
                 continue
             # Convex corner seen from inside: each wall lies on the vehicle's side of the other.
-            if not (_in_front(wa, wb) and _in_front(wb, wa)):
+            if not (_in_front(centroids[a], wb) and _in_front(centroids[b], wa)):
                 continue
             j = corner_jacobian(wa.distance_m, wa.normal_rad, wb.distance_m, wb.normal_rad)
             c4 = np.zeros((4, 4))
@@ -694,19 +701,23 @@ def _corners(walls: list[WallFeature], cfg: LineConfig) -> list[CornerFeature]:
     return out
 
 
-def _at_an_end(p: NDArray[np.float64], w: WallFeature, cfg: LineConfig) -> bool:
-    u = np.array([-math.sin(w.normal_rad), math.cos(w.normal_rad)])
-    s0, s1 = sorted((float(w.endpoints_m[0] @ u), float(w.endpoints_m[1] @ u)))
-    s = float(p @ u)
-    ext, tol = cfg.corner_extension_m, cfg.corner_end_tolerance_m
-    near_low = s0 - ext <= s <= s0 + tol
-    near_high = s1 - tol <= s <= s1 + ext
-    return near_low or near_high
+def _at_an_end(p: NDArray[np.float64], w: WallFeature, s_sorted: NDArray[np.float64],
+               cfg: LineConfig) -> bool:
+    """Whether ``p`` ends the wall: at most ``corner_end_fraction`` of its inliers lie beyond it
+    (a few stray points past a corner do not hide it; two lines that cross do not make one), and
+    it is at most ``corner_extension_m`` beyond the farthest inlier."""
+    s = float(p[0] * -math.sin(w.normal_rad) + p[1] * math.cos(w.normal_rad))
+    n = s_sorted.shape[0]
+    if s < float(s_sorted[0]) - cfg.corner_extension_m or (
+        s > float(s_sorted[-1]) + cfg.corner_extension_m
+    ):
+        return False
+    k = int(np.searchsorted(s_sorted, s))
+    return min(k, n - k) <= cfg.corner_end_fraction * n
 
 
-def _in_front(w: WallFeature, other: WallFeature) -> bool:
-    mid = 0.5 * (w.endpoints_m[0] + w.endpoints_m[1])
-    return bool(float(mid @ _normal(other.normal_rad)) < other.distance_m)
+def _in_front(point: NDArray[np.float64], other: WallFeature) -> bool:
+    return bool(float(point @ _normal(other.normal_rad)) < other.distance_m)
 
 
 # --------------------------------------------------------------------------------------------
@@ -774,6 +785,8 @@ def extract_features(
     segs = _merge(_ransac_segments(pts, config, gen), pts, config)
     segs.sort(key=lambda s: -s.idx.shape[0])
     walls = [_wall_feature(s, pts, t_ns, config) for s in segs]
-    corners = _corners(walls, config)
+    along = [np.sort(pts[sg.idx] @ np.array([-math.sin(w.normal_rad), math.cos(w.normal_rad)]))
+             for sg, w in zip(segs, walls, strict=True)]
+    corners = _corners(walls, along, [sg.fit.centroid for sg in segs], config)
     reason = "" if walls else f"no wall of ≥ {config.min_inliers} points among {len(idx)} echoes"
     return Extraction(tuple(walls), tuple(corners), pts, None, reason)

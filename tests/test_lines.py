@@ -337,22 +337,39 @@ def test_extract_features_is_reproducible_and_takes_an_injected_rng() -> None:
         assert abs(wall_near(a.walls, w.distance_m, w.normal_rad).distance_m - w.distance_m) < 1e-3
 
 
+def scan_of_points(p: NDArray[np.float64]) -> tuple[Scan, BeamDetections]:
+    """A scan and detections whose echo points are ``p`` (bearings quantised to 1 grad)."""
+    n = p.shape[0]
+    r = np.hypot(p[:, 0], p[:, 1])
+    angle = np.mod(np.rint(np.arctan2(p[:, 1], p[:, 0]) * 200 / math.pi), 400).astype(np.int64)
+    scan = Scan(np.arange(n, dtype=np.int64), angle, np.zeros((n, 10), np.uint8), 222)
+    return scan, BeamDetections(r, np.full(n, 200.0), np.zeros(n), np.ones(n))
+
+
+def test_lines_that_meet_mid_way_are_not_a_corner_but_a_corner_with_strays_is() -> None:
+    rng = np.random.default_rng(17)
+    wall = noisy_line_points(rng, 3.0, 0.0, np.linspace(-2.0, 2.0, 60), 0.003)  # x = 3
+    stub = noisy_line_points(rng, 1.0, -math.pi / 2, np.linspace(1.0, 2.9, 30), 0.003)  # y = −1
+    scan, det = scan_of_points(np.concatenate([wall, stub]))
+    ext = extract_features(scan, SonarMount(), CFG, detections=det)
+    assert len(ext.walls) == 2 and ext.corners == ()  # (3, −1) is mid-way along x = 3
+    # The same wall ending at y = −1, with 3 stray points past the end: a corner.
+    end = noisy_line_points(rng, 3.0, 0.0, np.concatenate([np.linspace(-1.0, 2.0, 50),
+                                                          [-1.2, -1.3, -1.45]]), 0.003)
+    scan, det = scan_of_points(np.concatenate([end, stub]))
+    ext = extract_features(scan, SonarMount(), CFG, detections=det)
+    assert len(ext.corners) == 1
+    np.testing.assert_allclose(ext.corners[0].xy_m, [3.0, -1.0], atol=0.01)
+
+
 def test_gap_split_drops_an_isolated_collinear_cluster_and_merge_joins_pieces() -> None:
     """Points of one wall in two pieces 1.5 m apart (too far to bridge) plus a 6-point cluster on
     the same line 4 m beyond: the pieces are merged into one wall, the cluster is left out."""
     rng = np.random.default_rng(12)
     s = np.concatenate([np.linspace(-3.0, -0.5, 40), np.linspace(1.0, 3.0, 30),
                         np.linspace(7.0, 7.2, 6)])
-    p = noisy_line_points(rng, 4.0, 0.0, s, 0.003)
-    n = p.shape[0]
-    r = np.hypot(p[:, 0], p[:, 1])
-    bearing = np.arctan2(p[:, 1], p[:, 0])
-    angle = np.mod(np.rint(bearing * 200 / math.pi), 400).astype(np.int64)
-    scan = Scan(np.arange(n, dtype=np.int64), angle, np.zeros((n, 10), np.uint8), 222)
-    mount = SonarMount()
-    # Feed exact ranges along the quantised bearings: points = ranges on those bearings.
-    det = BeamDetections(r, np.full(n, 200.0), np.zeros(n), np.ones(n))
-    ext = extract_features(scan, mount, CFG, detections=det)
+    scan, det = scan_of_points(noisy_line_points(rng, 4.0, 0.0, s, 0.003))
+    ext = extract_features(scan, SonarMount(), CFG, detections=det)
     assert len(ext.walls) == 1
     w = ext.walls[0]
     assert w.n_points == 70
