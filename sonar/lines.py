@@ -337,11 +337,14 @@ def _detect_rows(
     j = np.where(has, span - 1 - jr, lo_q)
     v0, v1 = sm[ri, j], sm[ri, np.minimum(j + 1, span - 1)]
     frac = np.where(has, (level - v0) / np.where(has, v1 - v0, 1.0), 0.0)
-    # No sample below the level before the peak (the echo rises inside the blanked zone): the
-    # earliest usable sample is the edge.
     i0 = np.minimum(f - w_back + j + b0, s_all - 2)
-    rng_out[fi] = ranges_m[i0] + frac * (ranges_m[i0 + 1] - ranges_m[i0])
-    strength[fi] = raw[:, hs + w_back : hs + span].max(axis=1)
+    # No sample below the level before the peak: the return was already high where the blanked
+    # zone ends, so its leading edge cannot be seen. That is what a ring-down tail longer than the
+    # blanking looks like (the in-air recording: every beam "echoes" at the blanking range, and
+    # those points make a false pool around the head), so it is no echo.
+    ok = fi[has]
+    rng_out[ok] = (ranges_m[i0] + frac * (ranges_m[i0 + 1] - ranges_m[i0]))[has]
+    strength[ok] = raw[:, hs + w_back : hs + span].max(axis=1)[has]
     return rng_out, strength, floor, sigma
 
 
@@ -391,12 +394,11 @@ def _detect_one(
     level = max(peak_sm - cfg.edge_drop_db * cfg.display_counts_per_db, 0.5 * (floor + peak_sm))
     lo_q = max(w_back - f, 0)
     below = np.flatnonzero(sm[lo_q:ip] < level)
-    if below.size:
-        j = lo_q + int(below[-1])
-        v0, v1 = float(sm[j]), float(sm[min(j + 1, span - 1)])
-        frac = (level - v0) / (v1 - v0)
-    else:
-        j, frac = lo_q, 0.0
+    if not below.size:  # no visible leading edge: a ring-down tail, not an echo (see above)
+        return math.nan, math.nan
+    j = lo_q + int(below[-1])
+    v0, v1 = float(sm[j]), float(sm[min(j + 1, span - 1)])
+    frac = (level - v0) / (v1 - v0)
     i0 = min(f - w_back + j + b0, s_all - 2)
     r0 = float(ranges_m[i0])
     return r0 + frac * (float(ranges_m[i0 + 1]) - r0), float(raw[hs + w_back : hs + span].max())
