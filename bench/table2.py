@@ -25,13 +25,16 @@ GOAL_P95_M = 0.05
 GOAL_RATIO = 5.0
 
 
-def one_seed(args: tuple[str, int]) -> dict[str, dict[str, np.ndarray]]:
+def one_seed(args: tuple[str, int, bool, float]) -> dict[str, dict[str, np.ndarray]]:
     """Estimates of one seed: {pipeline: {column: (2,) array or nan}}."""
-    name, seed = args
+    name, seed, hover, compass_sigma_deg = args
     sc = SCENARIOS[name]
-    scan = sc.scan(seed)
+    scan = sc.scan(seed, hover)
+    # The heading both pipelines get: the autopilot's compass, off by a random error if asked.
+    heading = sc.truth.yaw_rad + math.radians(
+        compass_sigma_deg * np.random.default_rng([seed, 1]).standard_normal())
     out = {}
-    for o in run_both(scan, sc.mount, sc.pool, sc.truth.yaw_rad, sc.truth):
+    for o in run_both(scan, sc.mount, sc.pool, heading, sc.truth):
         cols = {str(i): v for i, v in o.corners_r_m.items()}
         cols["auv"] = o.vehicle.xy_m if o.vehicle else np.full(2, np.nan)
         out[o.pipeline] = cols
@@ -43,11 +46,16 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--hover", action="store_true",
+                    help="vehicle wanders 5 cm / 1° RMS during the turn instead of being still")
+    ap.add_argument("--compass-sigma-deg", type=float, default=0.0,
+                    help="random error of the heading given to both pipelines (default 0: exact)")
     a = ap.parse_args()
     sc = SCENARIOS[a.scenario]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as ex:
-        results = list(ex.map(one_seed, [(a.scenario, s) for s in range(a.seeds)]))
+        results = list(ex.map(one_seed, [(a.scenario, s, a.hover, a.compass_sigma_deg)
+                                          for s in range(a.seeds)]))
     elapsed = time.perf_counter() - t0
 
     expected = corners_in_r(sc.pool, sc.truth)
@@ -66,6 +74,9 @@ def main() -> None:
           f"{np.ptp(sc.pool.polygon_m[:, 0]):g} × {np.ptp(sc.pool.polygon_m[:, 1]):g} m, vehicle "
           f"({sc.truth.x_m:g}, {sc.truth.y_m:g}), yaw {math.degrees(sc.truth.yaw_rad):g}°, "
           f"range {sc.sim.range_m:g} m, 400 grad × 1200 samples")
+    heading = f"compass error σ = {a.compass_sigma_deg:g}°" if a.compass_sigma_deg else "exact"
+    print(f"vehicle {'hovering (5 cm, 1° RMS wander)' if a.hover else 'still'}; heading given to "
+          f"both pipelines: {heading}")
     print()
     print(line("", "Coord", names))
     for ax, axis in enumerate("xy"):

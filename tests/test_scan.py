@@ -1,5 +1,7 @@
 """Scan assembly: full turns, back-and-forth sector sweeps, settings changes, empty pings."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -90,3 +92,40 @@ def test_points_body_deskew():
     deskew = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
     pts = s.points_body_m(np.array([0, 1]), np.array([1.0, 1.0]), SonarMount(), deskew)
     np.testing.assert_allclose(pts, [[1, 0], [0.5, 1]], atol=1e-12)
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ping-viewer"
+
+
+def _real_scans(name: str) -> list[Scan]:
+    if not DATA.is_dir():
+        pytest.skip("../shared/data is absent")
+    from sonar.pingviewer import read_pingviewer
+
+    return list(ScanAssembler().feed_all(read_pingviewer(DATA / name).pings()))
+
+
+def test_real_sector_recording_gives_back_and_forth_sweeps():
+    """pool-sector-5m.bin: 150–250 grad at 1 grad/step, reversing at each end (~4.9 sweeps)."""
+    scans = _real_scans("pool-sector-5m.bin")
+    sectors = [s for s in scans if s.kind == "sector"]
+    # The recording starts mid-sweep (at 203 grad, after 2 pings at other settings): 1 + 4 sweeps.
+    assert len(sectors) == 5
+    assert (sectors[0].angle_grad[0], sectors[0].angle_grad[-1]) == (203, 250)
+    sectors = sectors[1:]
+    for s in sectors:
+        assert s.sample_period_ticks == 222 and s.n_samples == 1200
+        assert {int(s.angle_grad.min()), int(s.angle_grad.max())} <= {150, 151, 249, 250}
+        assert 99 <= s.n_pings <= 101
+        assert np.all(np.diff(s.t_ns) > 0)
+    directions = [int(np.sign(s.angle_grad[-1] - s.angle_grad[0])) for s in sectors]
+    assert all(a == -b for a, b in zip(directions, directions[1:], strict=False))
+
+
+def test_real_full_turn_recording_gives_turns():
+    """full-turn-10m-in-air.bin: revolutions of 400, 402 and 337 pings at 444 ticks."""
+    scans = _real_scans("full-turn-10m-in-air.bin")
+    turns = [s for s in scans if s.kind == "turn"]
+    assert [s.n_pings for s in turns] == [400, 402]
+    assert all(s.sample_period_ticks == 444 and s.angular_span_grad() == 400 for s in turns)
+    assert scans[-1].kind == "partial" and scans[-1].n_pings == 337

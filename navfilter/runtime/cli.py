@@ -34,7 +34,9 @@ def _scan_from_bin(path: str, index: int | None) -> tuple[Scan, str]:
         raise UsageError(f"--scan-index {index} is out of range: {path} has {len(scans)} scans")
     s = scans[index]
     note = (f"{path}: scan {index} of {len(scans)} ({s.kind}, {s.n_pings} pings, "
-            f"{s.angular_span_grad()} grad){' — log truncated' if log.truncated else ''}")
+            f"{s.angular_span_grad()} grad)")
+    if log.truncated:
+        note += f" — truncated log: {log.message}"
     return s, note
 
 

@@ -11,7 +11,7 @@ from navfilter.runtime.fixreport import Pose2
 from sonar.geometry import SonarMount
 from sonar.poolmap import PoolMap
 from sonar.scan import Scan
-from sonar.sim import SonarSimConfig, SonarSimulator, static_trajectory
+from sonar.sim import SonarSimConfig, SonarSimulator, hovering_trajectory, static_trajectory
 
 
 @dataclass(frozen=True)
@@ -25,11 +25,18 @@ class Scenario:
     mount: SonarMount = field(default_factory=SonarMount)
     depth_m: float = 1.0
 
-    def scan(self, seed: int) -> Scan:
-        """One simulated full turn (400 pings of 1 grad), deterministic for ``seed``."""
-        sim = SonarSimulator(self.pool, self.sim, self.mount, rng=np.random.default_rng(seed))
+    def scan(self, seed: int, hover: bool = False) -> Scan:
+        """One simulated full turn (400 pings of 1 grad), deterministic for ``seed``.
+
+        ``hover``: the vehicle holds station imperfectly during the turn (5 cm and 1° RMS wander
+        about the set pose, ``sonar.sim.hovering_trajectory``) instead of being still.
+        """
+        rng = np.random.default_rng(seed)
+        sim = SonarSimulator(self.pool, self.sim, self.mount, rng=rng)
         t = self.truth
-        return sim.turn(static_trajectory(t.x_m, t.y_m, t.yaw_rad, self.depth_m))
+        traj = (hovering_trajectory(t.x_m, t.y_m, t.yaw_rad, self.depth_m, rng=rng) if hover
+                else static_trajectory(t.x_m, t.y_m, t.yaw_rad, self.depth_m))
+        return sim.turn(traj)
 
 
 L_POOL = PoolMap.from_points([[0, 0], [10, 0], [10, 4], [4, 4], [4, 8], [0, 8]])
