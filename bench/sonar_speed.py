@@ -51,6 +51,9 @@ def measure(scan: Scan, repeats: int) -> dict[str, float]:
     body, ping_index = paper.paper_points(scan, sc.mount, pcfg)
     det = lines.detect_scan(scan, lcfg)
 
+    def robust_extract() -> None:
+        lines.extract_features(scan, sc.mount, lcfg, detections=det)
+
     def robust_turn() -> None:
         ext = lines.extract_features(scan, sc.mount, lcfg, detections=det)
         lines.pose_fix(ext, sc.pool, yaw_prior_rad=yaw)
@@ -66,6 +69,7 @@ def measure(scan: Scan, repeats: int) -> dict[str, float]:
         "paper_turn": median_s(
             lambda: paper.paper_features(scan, body, ping_index, sc.pool, yaw, pcfg), repeats),
         "robust_turn": median_s(robust_turn, repeats),
+        "robust_extract": median_s(robust_extract, repeats),
         "paper_all": median_s(
             lambda: paper.run_paper_pipeline(scan, sc.mount, sc.pool, yaw, pcfg), repeats),
         "robust_all": median_s(robust_all, repeats),
@@ -89,8 +93,9 @@ def main() -> None:
     ):
         p, r = med[f"paper_{key}"] * scale, med[f"robust_{key}"] * scale
         print(f"{label + ' (' + unit + ')':<42}{p:>12.3f}{r:>12.3f}{p / r:>13.1f}×")
+    print(f"{'  robust: walls + corners alone (ms)':<42}{'':>12}{med['robust_extract'] * 1e3:>12.3f}")
     t = med["robust_turn"] * 1e3
-    print(f"robust per-turn extraction {t:.2f} ms (goal ≤ {GOAL_TURN_MS} ms): "
+    print(f"robust per-turn extraction + fix {t:.2f} ms (goal ≤ {GOAL_TURN_MS} ms): "
           f"{'met' if t <= GOAL_TURN_MS else 'NOT met'}; faster than the paper's pipeline: "
           f"{'yes' if med['robust_turn'] < med['paper_turn'] else 'no'}")
 
