@@ -146,6 +146,20 @@ class Belief:
         object.__setattr__(self, "x", x)
         object.__setattr__(self, "P", P)
 
+    @classmethod
+    def _trusted(cls, t_ns: int, x: NDArray[np.float64], P: NDArray[np.float64]) -> Belief:
+        """A belief from arrays the caller has already checked (finite, wrapped, ``P`` exactly
+        symmetric and positive definite): estimators use it on their hot path. The arrays are
+        copied and frozen like in the validating constructor."""
+        b = object.__new__(cls)
+        xc, Pc = np.array(x, dtype=np.float64), np.array(P, dtype=np.float64)
+        xc.setflags(write=False)
+        Pc.setflags(write=False)
+        object.__setattr__(b, "t_ns", int(t_ns))
+        object.__setattr__(b, "x", xc)
+        object.__setattr__(b, "P", Pc)
+        return b
+
     # Helpers -------------------------------------------------------------------------------
 
     def copy(self) -> Belief:

@@ -1,0 +1,250 @@
+"""Extended Kalman filter: filterpy's ``ExtendedKalmanFilter`` behind a small defensive wrapper.
+
+Predict (to time ``t``, ``Δt = t − t⁻``)::
+
+    F = ∂f/∂x (x⁻, u, Δt),  Q = Q(x⁻, u, Δt)          (set on the filter before every predict)
+    x = f(x⁻, u, Δt)                                    (``predict_x`` overridden: nonlinear f)
+    P = F P⁻ Fᵀ + Q
+
+Update (measurement ``z``, model ``h``, noise ``R``)::
+
+    H = ∂h/∂x (x⁻),  y = z ⊖ h(x⁻),  S = H P⁻ Hᵀ + R,  NIS = yᵀ S⁻¹ y
+    reject when z or R is not finite, R or S not SPD, or NIS > gate
+    K = P⁻ Hᵀ S⁻¹,  x = x⁻ + K y,  P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form)
+
+filterpy 2.0.0's ``ExtendedKalmanFilter.update`` already uses the Joseph form (read in its source,
+and pinned by a test), so the wrapper only passes the angle-aware residual, then symmetrises P
+and re-wraps the angles. ``predict_update`` is never used (it evaluates H before predicting).
+
+Guards: a step that would leave a non-finite state or a covariance that is not symmetric positive
+definite is undone and counted (``counters["numerical"]``); the estimator never hands out such a
+belief. A predict to a time not after the current one is refused and counted
+(``"time_backwards"``, or ``"zero_dt"`` for a repeated time stamp, which is harmless); a
+non-finite input is refused and counted (``"bad_input"``). A long gap is allowed: ``Q`` grows with
+``Δt``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import NDArray
+
+from navfilter.core.gating import nis as nis_of
+from navfilter.core.measurement import Measurement, UpdateReport
+from navfilter.core.motion import ImuDrivenPlanar, MotionInput
+from navfilter.core.state import ANGULAR_STATES, DIM, Belief, is_symmetric_pd
+
+__all__ = ["EkfEstimator"]
+
+_ANG = list(ANGULAR_STATES)
+_COUNTERS = (
+    "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
+    "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
+)
+
+
+class _NonlinearEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear motion ``f`` in ``predict_x``."""
+
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+
+    def __init__(self) -> None:
+        super().__init__(dim_x=DIM, dim_z=1)
+        self.motion: ImuDrivenPlanar | None = None
+        self.dt_s = 0.0
+
+    def predict_x(self, u: Any = 0) -> None:
+        assert self.motion is not None  # set by EkfEstimator before every predict
+        self.x = self.motion.f(self.x, u, self.dt_s)
+
+
+def _small_spd(A: NDArray[np.float64]) -> bool:
+    """Finite, symmetric, positive definite; closed form for 1×1 and 2×2 (the hot path)."""
+    k = A.shape[0]
+    if k == 1:
+        return bool(A[0, 0] > 0)  # NaN fails the comparison
+    if k == 2:
+        a, b, c, d = float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])
+        return (a > 0 and d > 0 and abs(b - c) <= 1e-9 * (a + d) and a * d - b * c > 0
+                and math.isfinite(a + b + c + d))
+    return is_symmetric_pd(A)
+
+
+def _small_nis(y: NDArray[np.float64], S: NDArray[np.float64]) -> float:
+    """``yᵀ S⁻¹ y`` for symmetric ``S``; NaN when ``S`` is not SPD."""
+    if not _small_spd(S):
+        return math.nan
+    k = S.shape[0]
+    if k == 1:
+        return float(y[0] * y[0] / S[0, 0])
+    if k == 2:
+        a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+        y0, y1 = float(y[0]), float(y[1])
+        return (d * y0 * y0 - 2.0 * b * y0 * y1 + a * y1 * y1) / (a * d - b * b)
+    return nis_of(y, S)
+
+
+def _wrap_angles(x: NDArray[np.float64]) -> None:
+    x[_ANG] = np.pi - np.mod(np.pi - x[_ANG], 2.0 * np.pi)
+
+
+class EkfEstimator:
+    """EKF over :mod:`navfilter.core.state` with defensive predict/update (module docstring).
+
+    Parameters
+    ----------
+    motion
+        The motion model (``f``, ``F``, ``Q``).
+    belief
+        Initial belief.
+
+    Attributes
+    ----------
+    counters
+        Counts of predicts, updates (accepted and each kind of rejection), refused predicts
+        and resets (a copy via :attr:`counters`).
+    """
+
+    def __init__(self, motion: ImuDrivenPlanar, belief: Belief) -> None:
+        self.motion = motion
+        self._kf = _NonlinearEKF()
+        self._kf.motion = motion
+        self._counters = dict.fromkeys(_COUNTERS, 0)
+        self._set(belief)
+
+    # State -------------------------------------------------------------------------------
+
+    def _set(self, belief: Belief) -> None:
+        self._kf.x = np.array(belief.x, dtype=np.float64)
+        self._kf.P = np.array(belief.P, dtype=np.float64)
+        self._t_ns = belief.t_ns
+        self._belief: Belief | None = belief
+
+    @property
+    def belief(self) -> Belief:
+        """The current belief (validated, immutable)."""
+        if self._belief is None:
+            # _accept_step checked the arrays: finite, wrapped, P exactly symmetric and SPD.
+            self._belief = Belief._trusted(self._t_ns, self._kf.x, self._kf.P)
+        return self._belief
+
+    @property
+    def t_ns(self) -> int:
+        return self._t_ns
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self._counters)
+
+    @property
+    def resets(self) -> int:
+        return self._counters["resets"]
+
+    def reset(self, belief: Belief) -> None:
+        """Replace the belief (re-initialisation), counted in :attr:`resets`."""
+        self._set(belief)
+        self._counters["resets"] += 1
+
+    # Predict -----------------------------------------------------------------------------
+
+    def predict(self, u: MotionInput, t_ns: int) -> Belief:
+        """Propagate to ``t_ns`` under ``u``; refused (belief unchanged, counted) when ``t_ns``
+        is not after the current time, ``u`` is not finite or the result is not usable."""
+        if t_ns <= self._t_ns:
+            self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
+            return self.belief
+        if not u.finite:
+            self._counters["bad_input"] += 1
+            return self.belief
+        dt = (t_ns - self._t_ns) * 1e-9
+        kf = self._kf
+        x0, P0 = kf.x, kf.P
+        kf.F = self.motion.F(x0, u, dt)
+        kf.Q = self.motion.Q(x0, u, dt)
+        kf.dt_s = dt
+        kf.predict(u=u)
+        if not self._accept_step(x0, P0):
+            self._counters["numerical"] += 1
+            return self.belief
+        self._t_ns = t_ns
+        self._counters["predicts"] += 1
+        return self.belief
+
+    # Update ------------------------------------------------------------------------------
+
+    def update(self, m: Measurement) -> UpdateReport:
+        """Apply ``m`` if it is finite and inside its gate; the report says what happened."""
+        self._counters["updates"] += 1
+        model = m.model
+        k = model.dim
+        z, R = m.z, m.R
+        nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
+        if z.shape != (k,) or R.shape != (k, k):
+            return self._reject(m, "rejected_nonfinite",
+                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)", nan_y,
+                                nan_s, math.nan)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+            return self._reject(m, "rejected_nonfinite",
+                                f"non-finite measurement z={z.tolist()} R={R.tolist()}", nan_y,
+                                nan_s, math.nan)
+        if not _small_spd(R):
+            return self._reject(m, "rejected_nonfinite",
+                                f"R is not symmetric positive definite: {R.tolist()}", nan_y,
+                                nan_s, math.nan)
+        kf = self._kf
+        x0, P0 = kf.x, kf.P
+        H = model.jacobian(x0)
+        z_hat = model.h(x0)
+        y = model.residual(z, z_hat)
+        S = H @ P0 @ H.T + R
+        S = 0.5 * (S + S.T)
+        nis = _small_nis(y, S)
+        if not math.isfinite(nis):
+            return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD",
+                                y, S, nis)
+        if nis > m.gate_chi2:
+            return self._reject(m, "rejected_gate",
+                                f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
+        kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: z_hat, R=R,
+                  residual=model.residual)
+        if not self._accept_step(x0, P0):
+            return self._reject(m, "rejected_numerical",
+                                "update gave a non-finite state or a covariance that is not SPD",
+                                y, S, nis)
+        self._counters["accepted"] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
+
+    # Guards ------------------------------------------------------------------------------
+
+    def _accept_step(self, x0: NDArray[np.float64], P0: NDArray[np.float64]) -> bool:
+        """Symmetrise P and wrap the angles of the filter's new state; undo it when unusable."""
+        kf = self._kf
+        x = np.asarray(kf.x, dtype=np.float64).reshape(DIM)
+        P = np.asarray(kf.P, dtype=np.float64)
+        P = 0.5 * (P + P.T)
+        _wrap_angles(x)
+        # One reduction catches NaN and inf anywhere (an overflowing sum is rejected too, which
+        # is right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky.
+        ok = math.isfinite(float(x.sum()) + float(P.sum()))
+        if ok:
+            try:
+                np.linalg.cholesky(P)
+            except np.linalg.LinAlgError:
+                ok = False
+        if not ok:
+            kf.x, kf.P = x0, P0
+            return False
+        kf.x, kf.P = x, P
+        self._belief = None
+        return True
+
+    def _reject(self, m: Measurement, counter: str, reason: str, y: NDArray[np.float64],
+                S: NDArray[np.float64], nis: float) -> UpdateReport:
+        self._counters[counter] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, False, reason, np.asarray(y, dtype=np.float64),
+                            np.asarray(S, dtype=np.float64), float(nis))
