@@ -34,7 +34,7 @@ sample, 80 µs pulse) with 2-grad steps: a turn is 200 pings at the simulator's 
 ``23.8 ms + 1.40 ms/m · 15 m + 6 ms`` = 50.8 ms per ping, 10.2 s per turn. In a 25 × 7 m pool at
 5 m the vehicle sees only the two long walls for most of the pool, so x is unobservable for long
 stretches; at 15 m an end wall (and so both axes) is in view from anywhere in the pool, and a turn
-still takes 10 s rather than the 12.4 s of 1-grad steps at 5 m (or 25 s at 15 m). The cost is angular
+still takes 10 s rather than the 12.4 s of 1-grad steps at 5 m (or 17.9 s at 15 m). The cost is angular
 resolution (2 grad = 1.8°, about the 2° beam width, so nothing is lost) and range resolution
 (12.5 mm instead of 4.2 mm).
 
@@ -44,8 +44,8 @@ Runs
 ``numpy.random.SeedSequence(seed).spawn``) draw the IMU biases, the autopilot noise and the sonar,
 so changing one part of a scenario does not reshuffle the others. The events are the imu samples
 and the :class:`sonar.ping.Ping` objects, sorted by ``t_ns`` (autopilot samples before a ping at the
-same nanosecond). Simulating the sonar dominates the cost (~1–2 ms per ping: a 120 s run is ~2400
-pings).
+same nanosecond). Simulating the sonar dominates the cost (≈ 0.6 ms per ping at 15 m on this
+machine: the 120 s lawnmower, 2363 pings and 10 200 autopilot samples, renders in ≈ 1.5 s).
 """
 
 from __future__ import annotations
@@ -597,7 +597,7 @@ VEHICLE_SCENARIOS: dict[str, VehicleScenario] = {
     "l-pool": VehicleScenario(
         "l-pool", L_POOL,
         FigureEightTrajectory((5.0, 2.0), 3.0, 1.0, 60.0, SpeedProfile(1.0, 0.0, 4.0)), 90.0,
-        description="figure-eight (±3 m × ±1 m, 60 s period, ≤ 0.36 m/s) in the L-pool's long arm",
+        description="figure-eight (±3 m × ±1 m, 60 s period, ≤ 0.38 m/s, ≤ 14.5 °/s), L-pool long arm",
     ),
     "rotated-map": VehicleScenario(
         "rotated-map", POOL_25X7, lawnmower((1.0, 24.0), (1.0, 6.0), 3, 0.3), 120.0,
@@ -614,7 +614,7 @@ VEHICLE_SCENARIOS: dict[str, VehicleScenario] = {
     "figure-eight": VehicleScenario(
         "figure-eight", POOL_25X7,
         FigureEightTrajectory((12.5, 3.5), 6.0, 2.0, 120.0, SpeedProfile(1.0, 0.0, 4.0)), 120.0,
-        description="figure-eight (±6 m × ±2 m, 120 s period, ≤ 0.44 m/s) mid-pool",
+        description="figure-eight (±6 m × ±2 m, 120 s period, ≤ 0.38 m/s, ≤ 7.2 °/s) mid-pool",
     ),
     "turn": VehicleScenario(
         "turn", POOL_25X7, TurnInPlaceTrajectory(12.5, 3.5, 0.0, math.radians(10.0)), 60.0,
