@@ -182,21 +182,21 @@ def test_a_wall_beyond_the_end_of_its_map_segment_is_not_matched() -> None:
 
 
 def _walls_fix() -> PoseFix:
-    from sonar.features import Extraction as Ext
-
-    fix = pose_fix(Ext(exact_walls()), RECT)  # no prior: ambiguous between the twins
+    fix = pose_fix(Extraction(exact_walls()), RECT)  # no prior: ambiguous between the twins
     assert fix.ambiguous and fix.best is not None
     return fix
 
 
 def test_resolve_symmetric_picks_the_twin_the_heading_prior_supports() -> None:
     fix = _walls_fix()
+    best = fix.best
+    assert best is not None
     for prior, want in ((math.radians(5.0), TRUTH), (math.pi - 0.1, (4.0, 4.0, math.pi))):
         h = resolve_symmetric(fix, prior, math.radians(10.0))
         assert (h.x_m, h.y_m) == pytest.approx(want[:2], abs=1e-6)
         assert float(wrap_angle(h.yaw_rad - want[2])) == pytest.approx(0.0, abs=1e-6)
         assert h.consistent and "by the heading prior" in h.reason
-        assert h.flipped == (h is not fix.best and (h.x_m, h.y_m) != (fix.best.x_m, fix.best.y_m))
+        assert h.flipped == (math.hypot(h.x_m - best.x_m, h.y_m - best.y_m) > 1.0)
 
 
 def test_resolve_symmetric_flips_a_wrong_best_and_says_so() -> None:

@@ -196,7 +196,8 @@ class WallLine(_ModelBase):
         if not (math.isfinite(self.normal_rad) and math.isfinite(self.distance_m)):
             raise ValueError(f"WallLine needs finite values, got normal_rad={self.normal_rad!r}, "
                              f"distance_m={self.distance_m!r}")
-        object.__setattr__(self, "normal_rad", float(self.normal_rad))
+        # Canonical angle in (−π, π], so equal lines compare equal.
+        object.__setattr__(self, "normal_rad", float(_wrap(np.asarray(float(self.normal_rad)))))
         object.__setattr__(self, "distance_m", float(self.distance_m))
 
     @staticmethod
@@ -214,7 +215,7 @@ class WallLine(_ModelBase):
 
     def flipped(self) -> WallLine:
         """The same line seen from the other side (an obstacle's second face)."""
-        return WallLine(float(_wrap(np.asarray(self.normal_rad + math.pi))), -self.distance_m)
+        return WallLine(self.normal_rad + math.pi, -self.distance_m)
 
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
