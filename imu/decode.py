@@ -282,7 +282,7 @@ class MavlinkDecoder:
     def bad_time(self) -> int:
         return self.counters.bad_time
 
-    def decode(self, msg: Mapping[str, Any], t_ns: int) -> Sample | None:
+    def decode(self, msg: Mapping[str, Any], t_ns: int | np.integer[Any]) -> Sample | None:
         """One message dict at receipt time ``t_ns`` → a sample, or ``None`` (counted) if dropped."""
         c = self.counters
         mtype = msg.get("mavpackettype") if isinstance(msg, Mapping) else None

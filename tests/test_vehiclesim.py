@@ -33,7 +33,7 @@ from sonar.geometry import sample_ranges_m
 from sonar.ping import Ping
 
 S = 1_000_000_000
-LAWNMOWER = VEHICLE_SCENARIOS["lawnmower"].trajectory
+LAWNMOWER = lawnmower((1.0, 24.0), (1.0, 6.0), 3, 0.3)  # as the "lawnmower" scenario
 
 TRAJECTORIES: dict[str, Trajectory3] = {
     "lawnmower": LAWNMOWER,
@@ -106,6 +106,7 @@ def test_dead_reckoning_ideal_imu_within_1cm(traj: Trajectory3) -> None:
 
 def test_lawnmower_margin_speed_and_coverage() -> None:
     traj = LAWNMOWER
+    assert VEHICLE_SCENARIOS["lawnmower"].trajectory == traj
     period_s = traj.length_m / 0.3 + 4.0
     clear = clearance_m(POOL_25X7, traj, 0, round(2 * period_s * S), step_s=0.05)
     assert clear == pytest.approx(1.0, abs=1e-9)  # the legs at y = 1 and 6; turns end 1 m from the ends
