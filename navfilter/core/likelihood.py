@@ -1,0 +1,352 @@
+"""Likelihood field of the pool map for per-beam echo points (AMCL's ``likelihood_field`` model).
+
+Model
+-----
+An echo point ``p_b`` (body frame FRD, m) seen from a pose ``(t, ψ)`` lies at
+``p = t + R(ψ) p_b`` in the map frame (:func:`sonar.geometry.rotation`). Its likelihood is the
+mixture of a hit on the nearest reflecting segment and a uniform return over the range::
+
+    p(p_b | t, ψ) = z_hit · N(d(p); 0, σ_hit) + z_rand / max_range_m
+    N(d; 0, σ)    = exp(−d² / 2σ²) / (√(2π) σ)
+
+with ``d(p)`` the distance from ``p`` to the nearest wall or obstacle segment of the map (both are
+densities over one metre of range, so the mixture is a proper density in ``d``). Points are
+treated as independent and their log-likelihoods summed; because neighbouring beams of a scanning
+sonar share the same wall and attitude errors, the sum is *tempered* by ``1 / tempering_k``
+(``k`` neighbouring echoes count as one independent observation; ``k = 1`` is the plain product).
+A point outside the grid (farther than ``margin_m`` outside the pool's bounding box, where the
+hit term is negligible) gets the ``z_rand`` floor ``log(z_rand / max_range_m)``.
+
+Grid
+----
+The field precomputes, on the nodes ``(x0 + i h, y0 + j h)`` of a grid over the pool's bounding box
+plus ``margin_m`` (``h = resolution_m``), the *exact* distance to the map's segments (vectorised
+point–segment distance, no rasterisation). Two arrays are kept:
+
+* ``signed_distance_m``: the distance to the polygon boundary, positive inside the pool and negative
+  outside, plus ``obstacle_distance_m`` (unsigned, ``inf`` with no obstacles). The signed distance
+  is smooth across the walls, where echo points concentrate, so bilinear interpolation of it is
+  exact on axis-aligned walls and second-order accurate elsewhere; its only kinks lie on the medial
+  axis, far from the walls. :meth:`distance_m` returns ``min(|sd|, d_obs)`` interpolated.
+* ``log_density``: the mixture's log-density at every node, which :meth:`log_likelihood`
+  interpolates bilinearly (or takes from the nearest node). Interpolating the log-density rather
+  than the distance saves an ``exp`` and a ``log`` per point × particle; its error is at most
+  ``≈ h² / 8σ²`` nats at a wall (``0.03`` nats for ``h = 5 cm``, ``σ = 10 cm``), equivalent to
+  widening ``σ`` by a fraction of ``h``.
+
+A rasterised map with ``scipy.ndimage.distance_transform_edt`` was measured as the alternative
+(``bench/pf_speed.py`` prints both): at the same resolution it is only accurate to about one cell
+(the wall is snapped to cell centres), while the exact node distances are built in a few tens of
+ms for the 25 × 7 m pool and the interpolated distance is within a few mm of the truth near walls.
+
+Cost
+----
+``log_likelihood`` is ``O(N M)`` in the ``N`` particles and ``M`` points, all vectorised: the
+points are subsampled evenly (in their given order, i.e. over bearing) to at most ``max_points``
+(documented cap, ``None`` for no cap), then transformed, looked up and summed in chunks of particles
+to bound memory.
+
+Non-finite points are dropped (and counted in :attr:`LikelihoodField.rejected_points`); a particle
+row that is not finite gets ``−inf`` (it explains nothing).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from sonar.poolmap import PoolMap
+
+Interpolation = Literal["bilinear", "nearest"]
+
+_CHUNK_ELEMENTS = 1 << 17
+"""Particles × points per chunk: the (n, M, 4) float32 patch gather stays in cache (2 MB)."""
+
+
+def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np.float64]:
+    """Exact Euclidean distance from each point to each segment.
+
+    Parameters
+    ----------
+    points_m
+        ``(P, 2)`` points (m).
+    segments_m
+        ``(K, 2, 2)`` segments ``(start, end)`` (m).
+
+    Returns
+    -------
+    ``(P, K)`` distances ``|p − a − τ e|`` with ``e = b − a`` and
+    ``τ = clip((p − a)·e / |e|², 0, 1)`` (a zero-length segment is its start point).
+    """
+    p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+    s = np.asarray(segments_m, dtype=np.float64).reshape(-1, 2, 2)
+    a = s[:, 0]
+    e = s[:, 1] - a
+    ee = np.einsum("kj,kj->k", e, e)
+    w = p[:, None, :] - a[None, :, :]  # (P, K, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau = np.where(ee > 0, np.einsum("pkj,kj->pk", w, e) / ee, 0.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    r = w - tau[..., None] * e[None, :, :]
+    return np.asarray(np.hypot(r[..., 0], r[..., 1]))
+
+
+@dataclass(eq=False)
+class LikelihoodField:
+    """Precomputed likelihood field of ``pool`` for echo points (see the module docstring).
+
+    Parameters
+    ----------
+    pool
+        The map; its walls and obstacles are the reflecting segments.
+    resolution_m
+        Grid spacing ``h`` (m). Keep it at or below ``sigma_hit_m``.
+    sigma_hit_m
+        Standard deviation ``σ_hit`` of an echo's distance from the wall it hit (m).
+    z_hit, z_rand
+        Mixture weights of the hit and uniform components (``z_hit + z_rand`` need not be 1;
+        only their ratio and the resulting log-likelihood scale matter).
+    max_range_m
+        Sonar range (m) over which the uniform component spreads.
+    margin_m
+        Grid extent beyond the pool's bounding box (m); beyond it the floor applies.
+    tempering_k
+        The summed log-likelihood is divided by this (``≥ 1``; 1 = independent points).
+    max_points
+        Cap on the points used per evaluation (evenly subsampled), ``None`` for all.
+    interpolation
+        ``"bilinear"`` (default) or ``"nearest"`` lookup of the log-density grid.
+    """
+
+    pool: PoolMap
+    resolution_m: float = 0.05
+    sigma_hit_m: float = 0.10
+    z_hit: float = 0.9
+    z_rand: float = 0.1
+    max_range_m: float = 5.0
+    margin_m: float = 1.0
+    tempering_k: float = 1.0
+    max_points: int | None = 256
+    interpolation: Interpolation = "bilinear"
+    rejected_points: int = field(default=0, init=False)
+    """Non-finite echo points dropped so far."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "resolution_m": self.resolution_m,
+            "sigma_hit_m": self.sigma_hit_m,
+            "max_range_m": self.max_range_m,
+        }
+        for name, v in checks.items():
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v!r}")
+        if not (math.isfinite(self.z_hit) and self.z_hit >= 0):
+            raise ValueError(f"z_hit must be ≥ 0, got {self.z_hit!r}")
+        if not (math.isfinite(self.z_rand) and self.z_rand > 0):
+            raise ValueError(f"z_rand must be > 0 (it is the floor), got {self.z_rand!r}")
+        if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise ValueError(f"margin_m must be ≥ 0, got {self.margin_m!r}")
+        if not (math.isfinite(self.tempering_k) and self.tempering_k >= 1):
+            raise ValueError(f"tempering_k must be ≥ 1, got {self.tempering_k!r}")
+        if self.max_points is not None and self.max_points < 1:
+            raise ValueError(f"max_points must be ≥ 1 or None, got {self.max_points!r}")
+        if self.interpolation not in ("bilinear", "nearest"):
+            raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {self.interpolation!r}")
+
+        h = self.resolution_m
+        segs = self.pool.segments_m
+        # The outer rings hold the floor, so the grid must reach where the hit term has vanished.
+        margin = max(self.margin_m, 6.0 * self.sigma_hit_m) + 2.0 * h
+        lo = segs.reshape(-1, 2).min(axis=0) - margin
+        hi = segs.reshape(-1, 2).max(axis=0) + margin
+        shape = np.ceil((hi - lo) / h).astype(int) + 1
+        if int(shape[0]) * int(shape[1]) > 50_000_000:
+            raise ValueError(f"likelihood grid of {shape} nodes is too large; raise resolution_m={h}")
+        self.origin_m: NDArray[np.float64] = lo
+        """Map position of node ``(0, 0)`` (m)."""
+        self.shape: tuple[int, int] = (int(shape[0]), int(shape[1]))
+        """Node counts ``(nx, ny)``; arrays are indexed ``[i, j]`` with ``x = x0 + i h``."""
+
+        xs = lo[0] + h * np.arange(self.shape[0])
+        ys = lo[1] + h * np.arange(self.shape[1])
+        nodes = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+        n_walls = len(self.pool.polygon_m)
+        wall_d = np.empty(len(nodes))
+        obs_d = np.full(len(nodes), np.inf)
+        step = max(1, (1 << 22) // max(1, len(segs)))  # nodes per chunk: bounded (P, K, 2) temps
+        for s in range(0, len(nodes), step):
+            d = segment_distance_m(nodes[s : s + step], segs)
+            wall_d[s : s + step] = d[:, :n_walls].min(axis=1)
+            if len(segs) > n_walls:
+                obs_d[s : s + step] = d[:, n_walls:].min(axis=1)
+        inside = self.pool.contains(nodes)
+        self.signed_distance_m: NDArray[np.float64] = np.where(inside, wall_d, -wall_d).reshape(
+            self.shape
+        )
+        """Signed distance to the polygon boundary at the nodes (m, positive inside)."""
+        self.obstacle_distance_m: NDArray[np.float64] = obs_d.reshape(self.shape)
+        """Distance to the nearest obstacle segment at the nodes (m, ``inf`` without obstacles)."""
+        self.has_obstacles: bool = len(segs) > n_walls
+
+        dist = np.minimum(wall_d, obs_d)
+        self.log_floor: float = math.log(self.z_rand / self.max_range_m)
+        """Log-density of a point that explains nothing (``log(z_rand / max_range_m)``)."""
+        self.log_density: NDArray[np.float64] = self._mixture_log_density(dist).reshape(self.shape)
+        """Mixture log-density at the nodes (log of 1/m)."""
+        self._set_lookup_tables()
+
+    def _set_lookup_tables(self) -> None:
+        # Two outer rings at exactly the floor: clipped off-grid coordinates read the floor.
+        v = self.log_density.astype(np.float32)
+        v[:2, :] = v[-2:, :] = v[:, :2] = v[:, -2:] = self.log_floor
+        self._flat = np.ascontiguousarray(v.ravel())
+        a = v[:-1, :-1]
+        patches = np.stack([a, v[:-1, 1:] - a, v[1:, :-1] - a, v[1:, 1:] - v[1:, :-1] - v[:-1, 1:] + a], -1)
+        self._patches = np.ascontiguousarray(patches.reshape(-1, 4))
+
+    # ------------------------------------------------------------------ per-point queries
+    def _mixture_log_density(self, d_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        s = self.sigma_hit_m
+        hit = self.z_hit * np.exp(-0.5 * (d_m / s) ** 2) / (math.sqrt(2.0 * math.pi) * s)
+        return np.asarray(np.log(hit + self.z_rand / self.max_range_m))
+
+    def exact_log_density(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
+        """The mixture log-density at map points from the exact segment distance (no grid)."""
+        p = np.asarray(points_map_m, dtype=np.float64).reshape(-1, 2)
+        d = segment_distance_m(p, self.pool.segments_m).min(axis=1)
+        return self._mixture_log_density(d)
+
+    def distance_m(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
+        """Distance (m) from map points ``(..., 2)`` to the nearest segment, interpolated bilinearly
+        from the grid; ``nan`` outside the grid and for non-finite points."""
+        p = np.asarray(points_map_m, dtype=np.float64)
+        flat = p.reshape(-1, 2)
+        sd, ok = self._bilinear(self.signed_distance_m, flat)
+        d = np.abs(sd)
+        if self.has_obstacles:
+            od, _ = self._bilinear(self.obstacle_distance_m, flat)
+            d = np.minimum(d, od)
+        return np.where(ok, d, np.nan).reshape(p.shape[:-1])
+
+    def log_density_at(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
+        """Grid log-density at map points ``(..., 2)`` (the floor outside the grid)."""
+        p = np.asarray(points_map_m, dtype=np.float64)
+        v, ok = self._bilinear(self.log_density, p.reshape(-1, 2))
+        return np.where(ok, v, self.log_floor).reshape(p.shape[:-1])
+
+    def _bilinear(
+        self, grid: NDArray[np.float64], p: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        h = self.resolution_m
+        nx, ny = self.shape
+        with np.errstate(invalid="ignore"):
+            gx = (p[:, 0] - self.origin_m[0]) / h
+            gy = (p[:, 1] - self.origin_m[1]) / h
+            ok = (gx >= 0) & (gx <= nx - 1) & (gy >= 0) & (gy <= ny - 1)
+        gx = np.where(ok, gx, 0.0)
+        gy = np.where(ok, gy, 0.0)
+        i = np.minimum(gx.astype(np.intp), nx - 2)
+        j = np.minimum(gy.astype(np.intp), ny - 2)
+        fx, fy = gx - i, gy - j
+        v = (1 - fx) * ((1 - fy) * grid[i, j] + fy * grid[i, j + 1]) + fx * (
+            (1 - fy) * grid[i + 1, j] + fy * grid[i + 1, j + 1]
+        )
+        return np.asarray(v), np.asarray(ok)
+
+    # ------------------------------------------------------------------ the PF's entry point
+    def select_points(self, points_body_m: ArrayLike) -> NDArray[np.float64]:
+        """The finite points that :meth:`log_likelihood` uses: non-finite rows dropped (counted),
+        then at most ``max_points`` evenly spaced ones kept, ``(M', 2)``."""
+        q = np.asarray(points_body_m, dtype=np.float64)
+        if q.size == 0:
+            return np.zeros((0, 2))
+        if q.ndim != 2 or q.shape[1] != 2:
+            raise ValueError(f"points_body_m must have shape (M, 2), got {q.shape}")
+        good = np.all(np.isfinite(q), axis=1)
+        self.rejected_points += int(np.count_nonzero(~good))
+        q = q[good]
+        if self.max_points is not None and len(q) > self.max_points:
+            # Even spacing keeps the angular coverage of a sector (points come in bearing order).
+            q = q[np.linspace(0, len(q) - 1, self.max_points).round().astype(np.intp)]
+        return q
+
+    def log_likelihood(self, points_body_m: ArrayLike, particles_xyyaw: ArrayLike) -> NDArray[np.float64]:
+        """Tempered log-likelihood of the echo points for every particle pose.
+
+        Parameters
+        ----------
+        points_body_m
+            ``(M, 2)`` echo points in the body frame (m); non-finite rows are dropped (counted).
+        particles_xyyaw
+            ``(N, 3)`` or ``(N, ≥3)`` poses ``(x_m, y_m, yaw_rad)`` in the map frame (extra
+            columns ignored).
+
+        Returns
+        -------
+        ``(N,)``: ``(1/k) Σ_m log p(p_b,m | particle)``; zeros when no point is usable; ``−inf``
+        for a non-finite particle.
+
+        Notes
+        -----
+        The grid coordinates of all points for all particles come from one matrix product,
+        ``[g_x; g_y] = [[c, −s, x − x0], [s, c, y − y0]] / h · [p_x; p_y; 1]``, in float32 (3 µm
+        at 1000 cells); coordinates are clipped to the grid, whose two outer rings of nodes hold
+        exactly the floor, so a point off the grid reads the floor without a mask. Each cell's
+        bilinear patch ``v = a + b f_y + c f_x + d f_x f_y`` is stored as four float32 and fetched
+        with one gather.
+        """
+        pts = self.select_points(points_body_m)
+        x = np.asarray(particles_xyyaw, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] < 3:
+            raise ValueError(f"particles must have shape (N, ≥3), got {x.shape}")
+        n = len(x)
+        out = np.zeros(n)
+        if len(pts) == 0 or n == 0:
+            return out
+        finite = np.all(np.isfinite(x[:, :3]), axis=1)
+        pose = np.where(finite[:, None], x[:, :3], 0.0)
+        inv_h = 1.0 / self.resolution_m
+        shift = 0.5 if self.interpolation == "nearest" else 0.0
+        c = np.cos(pose[:, 2]) * inv_h
+        s = np.sin(pose[:, 2]) * inv_h
+        # Far-off (finite) poses and points are clipped to ±1e6 cells / ±1e5 m: still far off the
+        # grid (they read the floor), but without overflowing float32.
+        ox = np.clip((pose[:, 0] - self.origin_m[0]) * inv_h + shift, -1e6, 1e6)
+        oy = np.clip((pose[:, 1] - self.origin_m[1]) * inv_h + shift, -1e6, 1e6)
+        b = np.concatenate([np.clip(pts.T, -1e5, 1e5), np.ones((1, len(pts)))]).astype(np.float32)
+        rows = max(1, _CHUNK_ELEMENTS // len(pts))
+        for lo in range(0, n, rows):
+            hi = min(n, lo + rows)
+            a = np.concatenate(
+                [np.stack([c[lo:hi], -s[lo:hi], ox[lo:hi]], 1), np.stack([s[lo:hi], c[lo:hi], oy[lo:hi]], 1)]
+            ).astype(np.float32)  # (2n, 3)
+            out[lo:hi] = self._sum_lookup(a @ b, hi - lo)
+        out /= self.tempering_k
+        out[~finite] = -np.inf
+        return out
+
+    def _sum_lookup(self, g: NDArray[np.float32], n: int) -> NDArray[np.float64]:
+        """Σ over points of the grid log-density at grid coordinates ``g = [g_x; g_y]`` (2n, M)."""
+        nx, ny = self.shape
+        gx, gy = g[:n], g[n:]
+        np.clip(gx, 0.0, nx - 1.001, out=gx)
+        np.clip(gy, 0.0, ny - 1.001, out=gy)
+        fl = np.floor(g)
+        ij = fl.astype(np.int32)
+        if self.interpolation == "nearest":
+            return np.asarray(self._flat[ij[:n] * ny + ij[n:]].sum(axis=1), dtype=np.float64)
+        g -= fl
+        k = ij[:n] * (ny - 1)
+        k += ij[n:]
+        q = np.take(self._patches, k, axis=0)  # (n, M, 4): a, b, c, d of each point's cell
+        # float32 sums over M ≤ a few hundred points: ~1e-5 relative, far below the model's error.
+        total = q[..., 0].sum(axis=1)
+        total += np.einsum("nm,nm->n", q[..., 1], gy)
+        total += np.einsum("nm,nm->n", q[..., 2], gx)
+        gx *= gy
+        total += np.einsum("nm,nm->n", q[..., 3], gx)
+        return total.astype(np.float64)

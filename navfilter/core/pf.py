@@ -1,0 +1,771 @@
+"""Particle filter over the navigation state (Monte Carlo localisation with the IMU motion model).
+
+Cloud
+-----
+``N`` particles ``x_i`` (``(N, DIM)``, the state of :mod:`navfilter.core.state`) with normalised
+log-weights ``ℓ_i`` (``log Σ exp ℓ_i = 0``). The :attr:`ParticleEstimator.belief` is the weighted
+mean (circular for YAW and HDG_OFF: ``atan2(Σ w sin, Σ w cos)``) and the weighted covariance of
+the residuals about it (angles wrapped), plus a tiny diagonal floor so that a collapsed cloud
+still gives a symmetric positive-definite ``P``.
+
+Predict
+-------
+Every particle moves by the motion model, vectorised, with process noise drawn from the model's
+``Q`` (evaluated at the weighted mean; the model's noise does not depend on the state)::
+
+    x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(x̄, u, Δt)   (eigen square root)
+
+Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
+refused and counted (``time_backwards`` / ``zero_dt``), a non-finite input too (``bad_input``).
+Particles that come out non-finite or absurd (any component beyond ±1e6) are replaced by copies
+of usable ones (``rejected_particles``); if none is usable the step is refused (``numerical``).
+
+Updates
+-------
+``update(m)`` (a :class:`~navfilter.core.measurement.Measurement`): the cloud predicts the
+measurement, ``ẑ_i = h(x_i)``; its weighted mean ``z̄`` (circular on angular components) and
+covariance give the innovation ``y = z ⊖ z̄``, ``S = Σ w_i (ẑ_i ⊖ z̄)(ẑ_i ⊖ z̄)ᵀ + R`` and the
+``NIS = yᵀ S⁻¹ y`` for the report and the chi-square gate. If accepted,
+``ℓ_i += log p(z | x_i)`` (the model's ``log_likelihood``) and the weights are renormalised with
+``logsumexp``.
+
+``update_echoes(points_body_m, t_ns)``: ``ℓ_i += L(points | x_i)`` from the
+:class:`~navfilter.core.likelihood.LikelihoodField` (AMCL's likelihood field on the per-beam
+echoes). Echo updates also drive the recovery (below). Their report has no innovation (empty
+arrays, ``nis`` NaN); the per-point mean log-likelihood and ``w_fast / w_slow`` are in its reason
+and in :attr:`ParticleEstimator.echo_quality`.
+
+Resampling
+----------
+When ``ESS = 1 / Σ w_i² < resample_threshold · N``: systematic resampling (one uniform offset,
+``N`` equally spaced positions on the weight CDF). It is filterpy's
+``filterpy.monte_carlo.systematic_resample`` re-implemented with ``np.searchsorted`` and the
+injected generator because filterpy's draws from numpy's *global* RNG (no seed control), runs a
+Python loop (milliseconds at 10 000 particles) and can index past the end when round-off leaves
+the weight sum below the last position; the tests check both give the same indices for the same
+offset. After resampling the copies are *roughened* (Gordon et al. 1993) with independent
+Gaussian jitter per state, ``σ_j = max(roughening · std_j, jitter_floor_j)``, ``std_j`` the
+cloud's spread: a 0.1 fraction inflates the variance by 1 % per resampling, the floors (2 mm,
+0.05°, 1 mm/s) keep duplicates apart when the cloud has collapsed onto a few particles.
+
+Recovery (augmented MCL, Thrun et al., *Probabilistic Robotics* §8.3.5)
+-----------------------------------------------------------------------
+Each echo update measures how well the cloud explains the scan, as the weighted mean of the
+per-point geometric-mean likelihood ``w_avg = Σ w_i exp(L_i k / M)`` (``M`` points, ``k`` the
+field's tempering; per point so that the figure does not depend on how many echoes an update
+carries, unlike AMCL's fixed beam count). Two averages follow it::
+
+    w_slow += α_slow (w_avg − w_slow),   w_fast += α_fast (w_avg − w_fast)
+
+and a fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
+(when above ``min_injection_fraction``) is replaced by poses drawn uniformly over the pool
+(``PoolMap.contains``) with the yaw from the heading prior when one is set
+(:meth:`ParticleEstimator.set_heading_prior`, dead-reckoned by ``ψ̇ Δt`` in every predict), else
+the yaw of a particle drawn by weight; the other states are copied from particles drawn by
+weight. Unlike AMCL the averages are not zeroed after an injection (that would forget the
+"localised" level right after a kidnap), the injection is capped per update, and it happens
+whenever due, not only when the ESS triggers a resampling (after a kidnap every particle is
+equally wrong, so the ESS stays high).
+
+Global localisation
+-------------------
+:meth:`ParticleEstimator.global_init` spreads ``n`` particles uniformly over the pool interior with
+the yaw from the compass prior: ``ψ_i = compass − map_heading − b_i + ε_i``,
+``b_i ~ N(offset, σ_b²)`` (stored as HDG_OFF), ``ε_i ~ N(0, σ_compass²)``. A yaw prior is what
+resolves a rectangle's 180° twin: the twin's particles are never drawn. A cloud larger than
+``n_particles`` shrinks to ``n_particles`` at the first resampling after its position spread
+falls below ``shrink_std_m``.
+
+Limitation: a PF handles precise measurements of weakly coupled, slowly moving states (depth,
+compass offset) poorly; the cloud's spread in them comes only from the process noise and
+roughening. Initialise them near their values (the ``others`` belief of :meth:`global_init`, the
+first depth sample).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import logsumexp
+
+from navfilter.core.likelihood import LikelihoodField
+from navfilter.core.measurement import Measurement, UpdateReport
+from navfilter.core.motion import ImuDrivenPlanar, MotionInput
+from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_state
+from sonar.poolmap import PoolMap
+
+__all__ = ["ParticleEstimator", "ParticleSnapshot", "systematic_indices", "systematic_resample"]
+
+_ANG = np.zeros(DIM, dtype=bool)
+_ANG[list(ANGULAR_STATES)] = True
+_COUNTERS = (
+    "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
+    "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
+    "echo_updates", "echo_rejected", "rejected_points", "rejected_particles", "resamples",
+    "injections", "injected_particles", "stages",
+)
+_COV_FLOOR = 1e-12
+"""Diagonal added to the belief's covariance (units² of each state): keeps a collapsed cloud SPD."""
+_ABSURD = 1e6
+"""A particle with any |component| above this (m, m/s, rad, m/s²) is unusable, like a NaN one:
+no pool is a thousand kilometres wide, and it keeps the covariance sums far from overflow."""
+_DEFAULT_JITTER_FLOOR = {
+    State.X: 2e-3, State.Y: 2e-3, State.YAW: math.radians(0.05), State.VX: 1e-3, State.VY: 1e-3,
+}
+_DEFAULT_OTHERS_SIGMA = {
+    State.VX: 0.05, State.VY: 0.05, State.BAX: 0.01, State.BAY: 0.01, State.Z: 0.05,
+}
+
+
+def systematic_indices(weights: ArrayLike, n: int, offset: float) -> NDArray[np.intp]:
+    """Systematic resampling with a given offset ``u ∈ [0, 1)``: draw ``k`` is the first ``j``
+    with ``(u + k)/n < Σ_{i≤j} w_i``, exactly as ``filterpy.monte_carlo.systematic_resample``
+    (for ``n = len(weights)``). The weights are normalised here and the CDF's last entry set to 1
+    so that round-off can never select past the end."""
+    cdf = np.cumsum(np.asarray(weights, dtype=np.float64))
+    cdf /= cdf[-1]
+    cdf[-1] = 1.0
+    positions = (offset + np.arange(n)) / n
+    return np.asarray(np.searchsorted(cdf, positions, side="right"), dtype=np.intp)
+
+
+def systematic_resample(weights: ArrayLike, n: int, rng: np.random.Generator) -> NDArray[np.intp]:
+    """Systematic resampling of ``n`` indices with the offset ``u ~ U[0, 1)`` drawn from ``rng``."""
+    return systematic_indices(weights, n, float(rng.random()))
+
+
+def _circular_mean(a: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weighted circular mean of angles ``a`` (N, k) over axis 0."""
+    return np.asarray(np.arctan2(w @ np.sin(a), w @ np.cos(a)))
+
+
+def _weighted_mean_cov(
+    x: NDArray[np.float64], w: NDArray[np.float64], angular: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """``(mean, cov, residuals)``: weighted mean (circular on ``angular`` columns) and the
+    weighted covariance of the (wrapped) residuals about it."""
+    mean = w @ x
+    if np.any(angular):
+        mean[angular] = _circular_mean(x[:, angular], w)
+    e = x - mean
+    if np.any(angular):
+        e[:, angular] = np.pi - np.mod(np.pi - e[:, angular], 2.0 * np.pi)
+    cov = (e * w[:, None]).T @ e
+    return mean, 0.5 * (cov + cov.T), e
+
+
+def _sqrt_psd(Q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``L`` with ``L Lᵀ = Q`` for a symmetric positive semi-definite ``Q`` (eigen; negatives → 0)."""
+    vals, vecs = np.linalg.eigh(0.5 * (Q + Q.T))
+    return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
+
+
+@dataclass(frozen=True, eq=False)
+class ParticleSnapshot:
+    """Everything needed to restore a :class:`ParticleEstimator` (for rewinding delayed data)."""
+
+    t_ns: int
+    particles: NDArray[np.float64]
+    log_weights: NDArray[np.float64]
+    w_slow: float
+    w_fast: float
+    heading_prior: tuple[float, float] | None
+
+
+class ParticleEstimator:
+    """Particle filter with the :class:`~navfilter.core.ekf.EkfEstimator` API (module docstring).
+
+    Parameters
+    ----------
+    motion
+        The motion model (``f`` vectorised over particles, ``Q``).
+    n_particles
+        Particle count (a global initialisation may start larger and shrink to it).
+    rng
+        The only source of randomness.
+    field
+        Likelihood field for :meth:`update_echoes` (and the pool for injection); optional.
+    belief
+        Initial belief (Gaussian cloud); otherwise call :meth:`global_init` or :meth:`init_from`.
+    resample_threshold
+        Resample when ``ESS < resample_threshold · N``.
+    roughening
+        Jitter after resampling as a fraction of each state's spread.
+    jitter_floor
+        Minimum jitter per state ``(DIM,)`` (state units); default 2 mm, 0.05°, 1 mm/s.
+    alpha_slow, alpha_fast
+        Averaging rates of the recovery's ``w_slow`` and ``w_fast`` (per echo update).
+    max_injection_fraction, min_injection_fraction
+        Cap on the fraction of particles injected per echo update, and the fraction below which
+        nothing is injected (keeps noise in ``w_fast`` from forcing a resampling every update).
+    shrink_std_m
+        A cloud larger than ``n_particles`` shrinks to it once its position spread (largest
+        standard deviation) is below this (m).
+    progressive_ess, max_stages
+        Progressive correction: each stage keeps the ESS at or above ``progressive_ess · N``;
+        at most ``max_stages`` stages (the last applies whatever remains). ``max_stages=1``
+        turns it off.
+    """
+
+    def __init__(
+        self,
+        motion: ImuDrivenPlanar,
+        n_particles: int,
+        rng: np.random.Generator,
+        field: LikelihoodField | None = None,
+        *,
+        belief: Belief | None = None,
+        resample_threshold: float = 0.5,
+        roughening: float = 0.1,
+        jitter_floor: ArrayLike | None = None,
+        alpha_slow: float = 0.02,
+        alpha_fast: float = 0.3,
+        max_injection_fraction: float = 0.1,
+        min_injection_fraction: float = 0.01,
+        shrink_std_m: float = 0.5,
+        progressive_ess: float = 0.25,
+        max_stages: int = 6,
+    ) -> None:
+        if int(n_particles) != n_particles or n_particles < 2:
+            raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
+        if not 0.0 < resample_threshold <= 1.0:
+            raise ValueError(f"resample_threshold must lie in (0, 1], got {resample_threshold!r}")
+        if not (0.0 < alpha_slow < alpha_fast <= 1.0):
+            raise ValueError(f"need 0 < alpha_slow < alpha_fast ≤ 1, got {alpha_slow!r}, {alpha_fast!r}")
+        if not (0.0 <= min_injection_fraction <= max_injection_fraction <= 1.0):
+            raise ValueError(
+                f"need 0 ≤ min_injection_fraction ≤ max_injection_fraction ≤ 1, got "
+                f"{min_injection_fraction!r}, {max_injection_fraction!r}"
+            )
+        if not (math.isfinite(roughening) and roughening >= 0):
+            raise ValueError(f"roughening must be ≥ 0, got {roughening!r}")
+        self.motion = motion
+        self.n_particles = int(n_particles)
+        self.rng = rng
+        self.field = field
+        self.resample_threshold = float(resample_threshold)
+        self.roughening = float(roughening)
+        if jitter_floor is None:
+            floor = np.zeros(DIM)
+            for k, v in _DEFAULT_JITTER_FLOOR.items():
+                floor[k] = v
+        else:
+            floor = np.asarray(jitter_floor, dtype=np.float64).reshape(-1)
+            if floor.shape != (DIM,) or not np.all(np.isfinite(floor)) or np.any(floor < 0):
+                raise ValueError(f"jitter_floor must be {DIM} finite values ≥ 0, got {floor.tolist()}")
+        self.jitter_floor = floor
+        self.alpha_slow = float(alpha_slow)
+        self.alpha_fast = float(alpha_fast)
+        self.max_injection_fraction = float(max_injection_fraction)
+        self.min_injection_fraction = float(min_injection_fraction)
+        self.shrink_std_m = float(shrink_std_m)
+        if not 0.0 < progressive_ess <= 1.0 or int(max_stages) != max_stages or max_stages < 1:
+            raise ValueError(f"need progressive_ess in (0, 1] and integer max_stages ≥ 1, got "
+                             f"{progressive_ess!r}, {max_stages!r}")
+        self.progressive_ess = float(progressive_ess)
+        self.max_stages = int(max_stages)
+        self.last_stages = 0
+        """Progressive-correction stages of the last update."""
+        self._counters = dict.fromkeys(_COUNTERS, 0)
+        self._x = np.zeros((0, DIM))
+        self._logw = np.zeros(0)
+        self._t_ns = 0
+        self._belief: Belief | None = None
+        self._pool: PoolMap | None = field.pool if field is not None else None
+        self.w_slow = 0.0
+        self.w_fast = 0.0
+        self._heading_prior: tuple[float, float] | None = None  # (map yaw, variance)
+        self.echo_quality = math.nan
+        """Per-point geometric-mean likelihood of the last echo update under the prior cloud."""
+        if belief is not None:
+            self.init_from(belief)
+
+    # State ---------------------------------------------------------------------------------
+
+    @property
+    def initialised(self) -> bool:
+        return len(self._x) > 0
+
+    def _require(self) -> None:
+        if not self.initialised:
+            raise RuntimeError("ParticleEstimator is not initialised: call init_from() or global_init()")
+
+    @property
+    def particles(self) -> NDArray[np.float64]:
+        """A copy of the particles ``(N, DIM)``."""
+        return self._x.copy()
+
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """Normalised weights ``(N,)`` (a fresh array)."""
+        return np.exp(self._logw)
+
+    @property
+    def log_weights(self) -> NDArray[np.float64]:
+        return self._logw.copy()
+
+    @property
+    def ess(self) -> float:
+        """Effective sample size ``1 / Σ w_i²``."""
+        w = np.exp(self._logw)
+        return float(1.0 / np.dot(w, w)) if len(w) else 0.0
+
+    @property
+    def t_ns(self) -> int:
+        return self._t_ns
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return dict(self._counters)
+
+    @property
+    def resets(self) -> int:
+        return self._counters["resets"]
+
+    @property
+    def heading_prior(self) -> tuple[float, float] | None:
+        """The map-frame yaw prior ``(mean_rad, sigma_rad)`` used for injection, if any."""
+        if self._heading_prior is None:
+            return None
+        return self._heading_prior[0], math.sqrt(self._heading_prior[1])
+
+    def set_heading_prior(self, yaw_rad: float | None, sigma_rad: float = 0.0) -> None:
+        """Set (or clear, with ``None``) the map-frame yaw prior for injected particles, e.g.
+        ``compass − map_heading − b̂_ψ`` from the latest ATTITUDE."""
+        if yaw_rad is None:
+            self._heading_prior = None
+            return
+        if not (math.isfinite(yaw_rad) and math.isfinite(sigma_rad) and sigma_rad >= 0):
+            raise ValueError(f"heading prior must be finite with sigma ≥ 0, got {yaw_rad!r}, {sigma_rad!r}")
+        self._heading_prior = (float(np.pi - np.mod(np.pi - yaw_rad, 2 * np.pi)), float(sigma_rad) ** 2)
+
+    @property
+    def belief(self) -> Belief:
+        """Weighted mean and covariance of the cloud (circular mean for the angles)."""
+        self._require()
+        if self._belief is None:
+            w = np.exp(self._logw)
+            mean, cov, _ = _weighted_mean_cov(self._x, w, _ANG)
+            cov[np.diag_indices(DIM)] += _COV_FLOOR
+            try:
+                np.linalg.cholesky(cov)
+            except np.linalg.LinAlgError:  # round-off on a degenerate cloud: clip the spectrum
+                vals, vecs = np.linalg.eigh(cov)
+                cov = (vecs * np.clip(vals, _COV_FLOOR, None)) @ vecs.T
+                cov = 0.5 * (cov + cov.T)
+            self._belief = Belief(self._t_ns, mean, cov)
+        return self._belief
+
+    def _changed(self) -> None:
+        self._belief = None
+
+    def snapshot(self) -> ParticleSnapshot:
+        """The full filter state (copies), for :meth:`restore`."""
+        return ParticleSnapshot(self._t_ns, self._x.copy(), self._logw.copy(), self.w_slow,
+                                self.w_fast, self._heading_prior)
+
+    def restore(self, s: ParticleSnapshot) -> None:
+        """Return to a :meth:`snapshot` (not counted as a reset)."""
+        self._t_ns = s.t_ns
+        self._x = s.particles.copy()
+        self._logw = s.log_weights.copy()
+        self.w_slow, self.w_fast = s.w_slow, s.w_fast
+        self._heading_prior = s.heading_prior
+        self._changed()
+
+    # Initialisation ------------------------------------------------------------------------
+
+    def init_from(self, belief: Belief, n: int | None = None) -> None:
+        """A Gaussian cloud ``x_i ~ N(belief.x, belief.P)`` of ``n`` (default ``n_particles``)
+        particles with equal weights at ``belief.t_ns``; the recovery averages restart."""
+        n = self.n_particles if n is None else int(n)
+        L = _sqrt_psd(np.asarray(belief.P))
+        x = belief.x + self.rng.standard_normal((n, DIM)) @ L.T
+        self._set_cloud(wrap_state(x), belief.t_ns)
+        self._heading_prior = None
+
+    def reset(self, belief: Belief) -> None:
+        """Re-initialise from ``belief`` (:meth:`init_from`), counted in :attr:`resets`."""
+        self.init_from(belief)
+        self._counters["resets"] += 1
+
+    def set_particles(self, particles: ArrayLike, log_weights: ArrayLike | None = None,
+                      t_ns: int | None = None) -> None:
+        """Replace the cloud. Non-finite rows (or weights) are dropped and counted
+        (``rejected_particles``); raises ``ValueError`` when none is usable."""
+        x = np.array(particles, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != DIM:
+            raise ValueError(f"particles must have shape (N, {DIM}), got {x.shape}")
+        lw = np.zeros(len(x)) if log_weights is None else np.array(log_weights, dtype=np.float64)
+        if lw.shape != (len(x),):
+            raise ValueError(f"log_weights must have shape ({len(x)},), got {lw.shape}")
+        good = _usable(x) & np.isfinite(lw)
+        if not np.any(good):
+            raise ValueError(f"none of the {len(x)} particles is finite (and below {_ABSURD:g})")
+        self._counters["rejected_particles"] += int(np.count_nonzero(~good))
+        self._set_cloud(wrap_state(x[good]), self._t_ns if t_ns is None else int(t_ns), lw[good])
+
+    def _set_cloud(self, x: NDArray[np.float64], t_ns: int,
+                   log_weights: NDArray[np.float64] | None = None) -> None:
+        self._x = x
+        lw = np.zeros(len(x)) if log_weights is None else log_weights
+        self._logw = lw - logsumexp(lw)
+        self._t_ns = int(t_ns)
+        self.w_slow = self.w_fast = 0.0
+        self._changed()
+
+    def global_init(
+        self,
+        pool: PoolMap,
+        heading_prior_rad: float,
+        heading_sigma_rad: float,
+        n: int | None = None,
+        *,
+        map_heading_rad: float = 0.0,
+        heading_offset_rad: float = 0.0,
+        heading_offset_sigma_rad: float = 0.0,
+        others: Belief | None = None,
+        t_ns: int | None = None,
+    ) -> None:
+        """Particles uniform over the pool interior with the yaw from the compass prior.
+
+        Parameters
+        ----------
+        pool
+            The map (also used for injection when the estimator has no field).
+        heading_prior_rad, heading_sigma_rad
+            The compass heading (autopilot ATTITUDE.yaw, rad) and its standard deviation. With
+            the defaults below it is simply a map-frame yaw prior.
+        n
+            Particle count (default ``n_particles``; a larger cloud shrinks after convergence).
+        map_heading_rad
+            Compass heading of map +x.
+        heading_offset_rad, heading_offset_sigma_rad
+            Prior of the compass offset b_ψ (HDG_OFF): ``ψ = compass − map_heading − b_ψ``.
+        others
+            Mean and covariance for VX, VY, BAX, BAY, Z (marginals); default zero mean with
+            0.05 m/s, 0.01 m/s², 0.05 m spreads.
+        t_ns
+            Time of the cloud (default: keep the current time).
+        """
+        values = (heading_prior_rad, heading_sigma_rad, map_heading_rad, heading_offset_rad,
+                  heading_offset_sigma_rad)
+        if not all(math.isfinite(v) for v in values) or heading_sigma_rad < 0 or heading_offset_sigma_rad < 0:
+            raise ValueError(f"global_init needs finite headings and sigmas ≥ 0, got {values}")
+        n = self.n_particles if n is None else int(n)
+        if n < 2:
+            raise ValueError(f"global_init needs n ≥ 2 particles, got {n!r}")
+        self._pool = pool if self.field is None else self._pool
+        x = np.zeros((n, DIM))
+        x[:, [State.X, State.Y]] = self._uniform_in_pool(pool, n)
+        b = heading_offset_rad + heading_offset_sigma_rad * self.rng.standard_normal(n)
+        x[:, State.HDG_OFF] = b
+        x[:, State.YAW] = (heading_prior_rad - map_heading_rad - b
+                           + heading_sigma_rad * self.rng.standard_normal(n))
+        rest = [State.VX, State.VY, State.BAX, State.BAY, State.Z]
+        if others is not None:
+            mu = np.asarray(others.x)[rest]
+            sd = np.sqrt(np.diag(np.asarray(others.P))[rest])
+        else:
+            mu = np.zeros(len(rest))
+            sd = np.array([_DEFAULT_OTHERS_SIGMA[s] for s in rest])
+        x[:, rest] = mu + sd * self.rng.standard_normal((n, len(rest)))
+        self._set_cloud(wrap_state(x), self._t_ns if t_ns is None else int(t_ns))
+        mean_yaw = heading_prior_rad - map_heading_rad - heading_offset_rad
+        self.set_heading_prior(mean_yaw, math.hypot(heading_sigma_rad, heading_offset_sigma_rad))
+
+    def _uniform_in_pool(self, pool: PoolMap, n: int) -> NDArray[np.float64]:
+        """``n`` points uniform over the pool polygon (rejection sampling in its bounding box)."""
+        lo = pool.polygon_m.min(axis=0)
+        hi = pool.polygon_m.max(axis=0)
+        fill = abs(_polygon_area(pool.polygon_m)) / float(np.prod(hi - lo))
+        out: list[NDArray[np.float64]] = []
+        have = 0
+        while have < n:
+            m = int(1.2 * (n - have) / max(fill, 1e-3)) + 16
+            q = lo + (hi - lo) * self.rng.random((m, 2))
+            q = q[pool.contains(q)]
+            out.append(q)
+            have += len(q)
+        return np.concatenate(out)[:n]
+
+    # Predict -------------------------------------------------------------------------------
+
+    def predict(self, u: MotionInput, t_ns: int) -> Belief:
+        """Propagate every particle to ``t_ns`` under ``u`` with sampled process noise; refused
+        (cloud unchanged, counted) when ``t_ns`` is not after the current time or ``u`` is not
+        finite."""
+        self._require()
+        if t_ns <= self._t_ns:
+            self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
+            return self.belief
+        if not u.finite:
+            self._counters["bad_input"] += 1
+            return self.belief
+        dt = (t_ns - self._t_ns) * 1e-9
+        w = np.exp(self._logw)
+        mean = w @ self._x
+        Q = self.motion.Q(mean, u, dt)
+        x = self.motion.f(self._x, u, dt)
+        if np.any(Q):
+            x += self.rng.standard_normal(x.shape) @ _sqrt_psd(Q).T
+        x = wrap_state(x)
+        if not self._keep_finite(x):
+            self._counters["numerical"] += 1
+            return self.belief
+        self._t_ns = int(t_ns)
+        if self._heading_prior is not None:
+            # Dead-reckon the yaw prior with the model's ψ' = ψ + ψ̇ Δt and its noise.
+            yaw, var = self._heading_prior
+            yaw = float(np.pi - np.mod(np.pi - (yaw + u.yaw_rate_rad_s * dt), 2 * np.pi))
+            self._heading_prior = (yaw, var + float(Q[State.YAW, State.YAW]))
+        self._counters["predicts"] += 1
+        self._changed()
+        return self.belief
+
+    def _keep_finite(self, x: NDArray[np.float64]) -> bool:
+        """Install ``x`` as the cloud, replacing unusable rows (non-finite or absurd) by copies of
+        usable ones drawn by weight (counted); false (cloud untouched) when no row is usable."""
+        good = _usable(x)
+        if not np.all(good):
+            n_bad = int(np.count_nonzero(~good))
+            if n_bad == len(x):
+                return False
+            self._counters["rejected_particles"] += n_bad
+            w = np.where(good, np.exp(self._logw), 0.0)
+            src = systematic_resample(w, n_bad, self.rng)
+            x[~good] = x[src]
+            self._logw[~good] = self._logw[src]
+            self._logw -= logsumexp(self._logw)
+        self._x = x
+        return True
+
+    # Updates -------------------------------------------------------------------------------
+
+    def update(self, m: Measurement) -> UpdateReport:
+        """Weight the particles by ``m`` if it is finite and the cloud's NIS is inside its gate."""
+        self._require()
+        self._counters["updates"] += 1
+        model = m.model
+        k = model.dim
+        z, R = np.asarray(m.z), np.asarray(m.R)
+        nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
+        if z.shape != (k,) or R.shape != (k, k):
+            return self._reject(m, "rejected_nonfinite",
+                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)", nan_y, nan_s)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+            return self._reject(m, "rejected_nonfinite",
+                                f"non-finite measurement z={z.tolist()} R={R.tolist()}", nan_y, nan_s)
+        try:
+            np.linalg.cholesky(R)
+            if not np.allclose(R, R.T, rtol=1e-9, atol=0.0):
+                raise np.linalg.LinAlgError
+        except np.linalg.LinAlgError:
+            return self._reject(m, "rejected_nonfinite",
+                                f"R is not symmetric positive definite: {R.tolist()}", nan_y, nan_s)
+        w = np.exp(self._logw)
+        zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
+        ang = np.asarray(model.angular, dtype=bool)
+        z_bar, C, _ = _weighted_mean_cov(zp, w, ang)
+        y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
+        S = C + R
+        S = 0.5 * (S + S.T)
+        try:
+            Ls = np.linalg.cholesky(S)
+            v = np.linalg.solve(Ls, y)
+            nis = float(v @ v)
+        except np.linalg.LinAlgError:
+            nis = math.nan
+        if not math.isfinite(nis):
+            return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD", y, S, nis)
+        if nis > m.gate_chi2:
+            return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
+        ll = np.asarray(model.log_likelihood(z, R, self._x), dtype=np.float64)
+        if not self._progressive(ll, lambda x: np.asarray(model.log_likelihood(z, R, x))):
+            return self._reject(m, "rejected_numerical", "no particle has a finite likelihood", y, S, nis)
+        self._maybe_resample(inject=0)
+        self._counters["accepted"] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
+
+    def update_echoes(self, points_body_m: ArrayLike, t_ns: int) -> UpdateReport:
+        """Weight the particles by the likelihood field of the echo points ``(M, 2)`` (body frame,
+        m, de-skewed to the filter's time); then resample and inject as the module docstring says.
+        """
+        self._require()
+        if self.field is None:
+            raise RuntimeError("update_echoes needs a LikelihoodField (ParticleEstimator(field=...))")
+        empty_y, empty_s = np.zeros(0), np.zeros((0, 0))
+        before = self.field.rejected_points
+        try:
+            pts = self.field.select_points(points_body_m)
+        except ValueError as e:
+            self._counters["echo_rejected"] += 1
+            return UpdateReport(t_ns, "echoes", False, str(e), empty_y, empty_s, math.nan)
+        self._counters["rejected_points"] += self.field.rejected_points - before
+        if len(pts) == 0:
+            self._counters["echo_rejected"] += 1
+            return UpdateReport(t_ns, "echoes", False, "no finite echo points", empty_y, empty_s, math.nan)
+        self._counters["echo_updates"] += 1
+        ll = self.field.log_likelihood(pts, self._x)
+        # Recovery statistic: weighted mean of the per-point geometric-mean likelihood.
+        per_point = ll * (self.field.tempering_k / len(pts))
+        finite = np.isfinite(per_point)
+        w_avg = float(np.exp(logsumexp(self._logw[finite] + per_point[finite]))) if np.any(finite) else 0.0
+        field = self.field
+        if not self._progressive(ll, lambda x: field.log_likelihood(pts, x)):
+            self._counters["echo_rejected"] += 1
+            return UpdateReport(t_ns, "echoes", False, "no particle has a finite likelihood",
+                                empty_y, empty_s, math.nan)
+        self.echo_quality = w_avg
+        if self.w_slow == 0.0:
+            self.w_slow = self.w_fast = w_avg
+        else:
+            self.w_slow += self.alpha_slow * (w_avg - self.w_slow)
+            self.w_fast += self.alpha_fast * (w_avg - self.w_fast)
+        frac = 0.0
+        if self.w_slow > 0 and self._pool is not None:
+            frac = min(self.max_injection_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
+            if frac < self.min_injection_fraction:
+                frac = 0.0
+        n_inject = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
+        ess = self.ess
+        resampled = self._maybe_resample(inject=n_inject)
+        reason = (f"{len(pts)} points, per-point likelihood {w_avg:.3g}, w_fast/w_slow "
+                  f"{self.w_fast / self.w_slow if self.w_slow > 0 else math.nan:.3f}, ESS {ess:.0f}"
+                  f"{f', {self.last_stages} stages' if self.last_stages > 1 else ''}"
+                  f"{', resampled' if resampled else ''}"
+                  f"{f', injected {n_inject}' if n_inject else ''}")
+        return UpdateReport(t_ns, "echoes", True, reason, empty_y, empty_s, math.nan)
+
+    def _progressive(self, ll: NDArray[np.float64],
+                     evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> bool:
+        """Apply the log-likelihood ``ll`` (of the current particles) by progressive correction:
+        in stages ``ℓ += β_s ll``, ``Σ β_s = 1``, each ``β_s`` the largest that keeps the ESS at
+        or above ``progressive_ess · N``, with a resampling and roughening between stages and
+        ``ll`` re-evaluated (``evaluate``) on the moved particles. False when no particle has a
+        finite likelihood (cloud untouched)."""
+        ll = np.where(np.isnan(ll), -np.inf, ll)
+        if not math.isfinite(logsumexp(self._logw + ll)):
+            return False
+        remaining = 1.0
+        self.last_stages = 0
+        for stage in range(self.max_stages):
+            self.last_stages = stage + 1
+            beta = remaining
+            if stage < self.max_stages - 1:
+                beta = self._largest_beta(ll, remaining)
+            if not self._reweight(beta * ll):
+                return stage > 0  # a later stage found nothing finite: keep what was applied
+            remaining -= beta
+            if remaining <= 1e-9:
+                break
+            self._resample_roughen(len(self._x))
+            ll = np.asarray(evaluate(self._x), dtype=np.float64)
+            ll = np.where(np.isnan(ll), -np.inf, ll)
+        self._counters["stages"] += self.last_stages
+        return True
+
+    def _largest_beta(self, ll: NDArray[np.float64], remaining: float) -> float:
+        """Largest ``β ≤ remaining`` with ``ESS(ℓ + β ll) ≥ progressive_ess · N`` (bisection on
+        ``β``; the ESS decreases with ``β`` in practice). At least ``remaining / 64`` so the stages
+        always progress."""
+        n = len(ll)
+        target = self.progressive_ess * n
+
+        def ess(b: float) -> float:
+            lw = self._logw + b * ll
+            lw = lw - logsumexp(lw)
+            w = np.exp(lw)
+            return float(1.0 / np.dot(w, w))
+
+        if ess(remaining) >= target:
+            return remaining
+        lo, hi = remaining / 64.0, remaining
+        if ess(lo) < target:
+            return lo
+        for _ in range(12):
+            mid = 0.5 * (lo + hi)
+            if ess(mid) >= target:
+                lo = mid
+            else:
+                hi = mid
+        return lo
+
+    def _reweight(self, ll: NDArray[np.float64]) -> bool:
+        """``ℓ_i += ll_i`` and renormalise; NaN counts as −inf; false (weights untouched) when no
+        particle keeps a finite weight."""
+        ll = np.where(np.isnan(ll), -np.inf, ll)
+        lw = self._logw + ll
+        total = logsumexp(lw)
+        if not math.isfinite(total):
+            return False
+        lw -= total
+        self._logw = lw
+        self._changed()
+        return True
+
+    def _reject(self, m: Measurement, counter: str, reason: str, y: NDArray[np.float64],
+                S: NDArray[np.float64], nis: float = math.nan) -> UpdateReport:
+        self._counters[counter] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, False, reason, np.asarray(y, dtype=np.float64),
+                            np.asarray(S, dtype=np.float64), float(nis))
+
+    # Resampling ----------------------------------------------------------------------------
+
+    def _maybe_resample(self, inject: int) -> bool:
+        """Resample when the ESS is low or particles are to be injected; roughen; inject."""
+        n = len(self._x)
+        if inject == 0 and self.ess >= self.resample_threshold * n:
+            return False
+        w = np.exp(self._logw)
+        target = n
+        if n > self.n_particles:
+            _, cov, _ = _weighted_mean_cov(self._x[:, :2], w, np.zeros(2, dtype=bool))
+            if math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)) < self.shrink_std_m:
+                target = self.n_particles
+        inject = min(inject, target - 1)
+        extra = self._injected(inject, w) if inject > 0 else None
+        self._resample_roughen(target - inject)
+        if extra is not None:
+            self._x = np.concatenate([self._x, extra])
+            self._logw = np.full(len(self._x), -math.log(len(self._x)))
+            self._counters["injections"] += 1
+            self._counters["injected_particles"] += inject
+        return True
+
+    def _resample_roughen(self, n: int) -> None:
+        """Systematic resampling to ``n`` equally weighted particles, then roughening."""
+        idx = systematic_resample(np.exp(self._logw), n, self.rng)
+        x = self._x[idx]
+        _, _, e = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
+        sigma = np.maximum(self.roughening * e.std(axis=0), self.jitter_floor)
+        x += self.rng.standard_normal(x.shape) * sigma
+        self._x = wrap_state(x)
+        self._logw = np.full(n, -math.log(n))
+        self._counters["resamples"] += 1
+        self._changed()
+
+    def _injected(self, k: int, w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``k`` particles uniform over the pool, yaw from the heading prior (else from particles
+        drawn by weight), the other states copied from particles drawn by weight."""
+        assert self._pool is not None
+        src = self._x[self.rng.choice(len(self._x), size=k, p=w / w.sum())].copy()
+        src[:, [State.X, State.Y]] = self._uniform_in_pool(self._pool, k)
+        if self._heading_prior is not None:
+            yaw, var = self._heading_prior
+            src[:, State.YAW] = yaw + math.sqrt(var) * self.rng.standard_normal(k)
+        return src
+
+
+def _usable(x: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Rows that are finite and within ``±_ABSURD`` (NaN fails the comparison)."""
+    return np.asarray(np.all(np.abs(x) <= _ABSURD, axis=1))
+
+
+def _polygon_area(p: NDArray[np.float64]) -> float:
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -1,0 +1,400 @@
+"""Likelihood field and particle filter: distances, likelihood peak, global localisation,
+the rectangle's 180° twin, kidnap recovery, resampling, determinism and bad input.
+
+Echo points come from ``PoolMap.raycast`` (no sonar simulator): ``M`` rays at random body
+bearings from the true pose, ranges with Gaussian noise, points in the body frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.monte_carlo import systematic_resample as filterpy_systematic
+
+from navfilter.core.likelihood import LikelihoodField, segment_distance_m
+from navfilter.core.measurement import CompassHeading, DepthGauge, Measurement
+from navfilter.core.motion import ImuDrivenPlanar, MotionInput
+from navfilter.core.pf import ParticleEstimator, systematic_indices
+from navfilter.core.state import DIM, Belief, State
+from sonar.geometry import rotation, wrap_angle
+from sonar.poolmap import PoolMap
+
+L_POOL = PoolMap.from_points([[0, 0], [10, 0], [10, 4], [4, 4], [4, 8], [0, 8]])
+RECT = PoolMap.rectangle(25, 7)
+HALF_S_NS = 500_000_000
+
+
+def echoes(pool: PoolMap, pose: np.ndarray, m: int, rng: np.random.Generator,
+           sigma_m: float = 0.02, max_range_m: float = 5.0) -> np.ndarray:
+    """Body-frame echo points of ``m`` rays at random bearings (sorted) from ``pose``."""
+    b = np.sort(rng.uniform(-np.pi, np.pi, m))
+    r, _, _ = pool.raycast(pose[:2], b + pose[2], max_range_m)
+    ok = np.isfinite(r)
+    r = r[ok] + sigma_m * rng.standard_normal(int(ok.sum()))
+    return np.c_[r * np.cos(b[ok]), r * np.sin(b[ok])]
+
+
+def pose_error(pf: ParticleEstimator, truth: np.ndarray) -> tuple[float, float]:
+    x = pf.belief.x
+    return (float(np.hypot(*(x[:2] - truth[:2]))),
+            abs(float(wrap_angle(x[State.YAW] - truth[2]))))
+
+
+def run_static(pf: ParticleEstimator, pool: PoolMap, truth: np.ndarray, n_updates: int,
+               rng: np.random.Generator, m: int = 100) -> list[float]:
+    """Predict 0.5 s (no motion) then update with fresh echoes, ``n_updates`` times."""
+    errors = []
+    for _ in range(n_updates):
+        t = pf.t_ns + HALF_S_NS
+        pf.predict(MotionInput.zero(), t)
+        rep = pf.update_echoes(echoes(pool, truth, m, rng), t)
+        assert rep.accepted, rep.reason
+        errors.append(pose_error(pf, truth)[0])
+    return errors
+
+
+@pytest.fixture(scope="module")
+def l_field() -> LikelihoodField:
+    return LikelihoodField(L_POOL)
+
+
+@pytest.fixture(scope="module")
+def rect_field() -> LikelihoodField:
+    return LikelihoodField(RECT)
+
+
+# ------------------------------------------------------------------------- likelihood field
+
+
+@pytest.mark.parametrize("pool", [RECT, L_POOL, PoolMap.from_points(
+    [[0, 0], [8, 1], [7, 6], [1, 5]], obstacles=[[[3, 2], [5, 3]]])], ids=["rect", "L", "obstacle"])
+def test_field_distance_matches_exact_segment_distance(pool: PoolMap) -> None:
+    f = LikelihoodField(pool, resolution_m=0.05)
+    rng = np.random.default_rng(0)
+    lo = pool.segments_m.reshape(-1, 2).min(axis=0) - 0.5
+    hi = pool.segments_m.reshape(-1, 2).max(axis=0) + 0.5
+    p = rng.uniform(lo, hi, size=(5000, 2))
+    exact = segment_distance_m(p, pool.segments_m).min(axis=1)
+    err = np.abs(f.distance_m(p) - exact)
+    assert err.max() <= f.resolution_m  # the bound of the brief
+    assert err.max() < 0.3 * f.resolution_m  # measured: signed distance + bilinear is better
+    near = exact < 0.3  # where echoes lie: within a few mm (exact on axis-aligned walls)
+    assert np.quantile(err[near], 0.99) < 0.005
+
+
+def test_segment_distance_by_hand() -> None:
+    seg = np.array([[[0.0, 0.0], [2.0, 0.0]]])
+    d = segment_distance_m([[1, 1], [-3, 4], [2, -0.5], [5, 4]], seg)[:, 0]
+    np.testing.assert_allclose(d, [1.0, 5.0, 0.5, 5.0], atol=1e-12)
+
+
+def test_log_likelihood_matches_per_point_formula(l_field: LikelihoodField) -> None:
+    rng = np.random.default_rng(1)
+    pts = echoes(L_POOL, np.array([3.0, 2.0, 0.4]), 50, rng)
+    poses = np.c_[rng.uniform(-1, 11, 40), rng.uniform(-1, 9, 40), rng.uniform(-3, 3, 40)]
+    ll = l_field.log_likelihood(pts, poses)
+    for pose, value in zip(poses, ll, strict=True):
+        p_map = pose[:2] + pts @ rotation(pose[2]).T
+        s = l_field.sigma_hit_m
+        d = segment_distance_m(p_map, L_POOL.segments_m).min(axis=1)
+        dens = (l_field.z_hit * np.exp(-0.5 * (d / s) ** 2) / (math.sqrt(2 * math.pi) * s)
+                + l_field.z_rand / l_field.max_range_m)
+        # Grid interpolation of the log-density: ≤ h²/8σ² ≈ 0.03 nat per point at a wall.
+        assert abs(value - np.log(dens).sum()) < 0.04 * len(pts)
+
+
+def test_log_likelihood_peaks_at_the_true_pose(l_field: LikelihoodField) -> None:
+    rng = np.random.default_rng(2)
+    truth = np.array([7.0, 2.0, 0.3])
+    pts = echoes(L_POOL, truth, 200, rng)
+    offsets = np.array([[dx, dy, dyaw] for dx in np.linspace(-0.3, 0.3, 13)
+                        for dy in np.linspace(-0.3, 0.3, 13)
+                        for dyaw in np.radians(np.linspace(-6, 6, 13))])
+    ll = l_field.log_likelihood(pts, truth + offsets)
+    best = offsets[np.argmax(ll)]
+    assert np.hypot(best[0], best[1]) <= 0.051 and abs(best[2]) <= math.radians(1.01)
+    # Far poses are much worse: the floor for points that hit nothing.
+    far = l_field.log_likelihood(pts, np.array([[2.0, 6.0, 2.0]]))[0]
+    assert ll.max() - far > 100
+
+
+def test_log_likelihood_floor_outside_grid_and_bad_values(l_field: LikelihoodField) -> None:
+    pts = np.array([[1.0, 0.0], [np.nan, 1.0], [0.0, np.inf], [2.0, 0.5]])
+    before = l_field.rejected_points
+    ll = l_field.log_likelihood(pts, np.array([[1e6, 1e6, 0.0], [np.nan, 0, 0], [1e300, -1e300, 1]]))
+    assert l_field.rejected_points - before == 2
+    assert ll[0] == pytest.approx(2 * l_field.log_floor, abs=1e-5)
+    assert ll[1] == -np.inf  # a non-finite particle explains nothing
+    assert ll[2] == pytest.approx(2 * l_field.log_floor, abs=1e-5)
+    assert np.all(l_field.log_likelihood(np.zeros((0, 2)), np.zeros((3, 3))) == 0)
+
+
+def test_tempering_divides_and_nearest_is_close(l_field: LikelihoodField) -> None:
+    rng = np.random.default_rng(3)
+    pts = echoes(L_POOL, np.array([2.0, 3.0, -1.0]), 80, rng)
+    poses = np.array([[2.0, 3.0, -1.0], [2.1, 3.0, -1.0], [5.0, 2.0, 0.0]])
+    base = l_field.log_likelihood(pts, poses)
+    tempered = LikelihoodField(L_POOL, tempering_k=4.0).log_likelihood(pts, poses)
+    np.testing.assert_allclose(tempered, base / 4.0, rtol=1e-6)
+    nearest = LikelihoodField(L_POOL, interpolation="nearest").log_likelihood(pts, poses)
+    assert np.argmax(nearest) == 0
+    assert np.all(np.abs(nearest - base) < 0.5 * len(pts))
+
+
+def test_point_cap_subsamples_evenly() -> None:
+    f = LikelihoodField(RECT, max_points=10)
+    pts = np.c_[np.arange(100.0), np.zeros(100)]
+    sel = f.select_points(pts)
+    assert len(sel) == 10 and sel[0, 0] == 0 and sel[-1, 0] == 99
+
+
+def test_field_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError, match="sigma_hit_m"):
+        LikelihoodField(RECT, sigma_hit_m=0.0)
+    with pytest.raises(ValueError, match="tempering_k"):
+        LikelihoodField(RECT, tempering_k=0.5)
+    with pytest.raises(ValueError, match="shape"):
+        LikelihoodField(RECT).log_likelihood(np.zeros((3, 3)), np.zeros((1, 3)))
+
+
+# ------------------------------------------------------------------------- resampling
+
+
+def test_systematic_indices_equal_filterpys() -> None:
+    rng = np.random.default_rng(4)
+    # filterpy draws its offset from numpy's legacy global RNG: seed it, read the same offset,
+    # and put the global state back afterwards.
+    saved = np.random.get_state()  # noqa: NPY002
+    try:
+        for seed in range(20):
+            w = rng.random(300) ** 4
+            w /= w.sum()
+            np.random.seed(seed)  # noqa: NPY002
+            offset = np.random.random()  # noqa: NPY002
+            np.random.seed(seed)  # noqa: NPY002
+            np.testing.assert_array_equal(systematic_indices(w, len(w), offset),
+                                          filterpy_systematic(w))
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
+
+
+def test_resampling_keeps_the_mean_and_ess_is_right(l_field: LikelihoodField) -> None:
+    n = 4000
+    pf = ParticleEstimator(ImuDrivenPlanar(), n, np.random.default_rng(5), l_field)
+    pf.global_init(L_POOL, 0.0, 0.1)
+    rng = np.random.default_rng(6)
+    lw = -0.5 * ((pf.particles[:, State.X] - 3.0) / 1.0) ** 2 + rng.normal(0, 0.3, n)
+    pf.set_particles(pf.particles, lw)
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    assert pf.ess == pytest.approx(1.0 / np.sum(w**2), rel=1e-9)
+    np.testing.assert_allclose(pf.weights, w, rtol=1e-9)
+    before = pf.belief
+    pf.roughening = 0.0
+    pf.jitter_floor = np.zeros(DIM)
+    assert pf._maybe_resample(inject=0)  # ESS < N/2 here: it resamples
+    after = pf.belief
+    assert pf.ess == pytest.approx(n)
+    sd = np.sqrt(np.diag(before.P))
+    # Systematic resampling: the mean moves by far less than the Monte Carlo error sd/√N.
+    err = np.abs(after.x - before.x)
+    err[State.YAW] = abs(float(wrap_angle(after.x[State.YAW] - before.x[State.YAW])))
+    assert np.all(err <= sd / math.sqrt(n) + 1e-12)
+
+
+# ------------------------------------------------------------------------- global localisation
+
+
+def test_global_localisation_in_the_l_pool(l_field: LikelihoodField) -> None:
+    truth = np.array([7.0, 2.0, 0.3])
+    pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(7), l_field)
+    pf.global_init(L_POOL, truth[2] + 0.05, math.radians(5.0), n=10_000)
+    assert len(pf.particles) == 10_000 and np.all(L_POOL.contains(pf.particles[:, :2]))
+    errors = run_static(pf, L_POOL, truth, 4, np.random.default_rng(8))
+    assert errors[-1] < 0.05, errors
+    assert pose_error(pf, truth)[1] < math.radians(1.0)
+    assert len(pf.particles) == 2000  # the global cloud shrank once converged
+    b = pf.belief
+    assert np.all(np.linalg.eigvalsh(b.P) > 0) and np.allclose(b.P, b.P.T)
+    # The spread is honest: the error is within 4 sigma of the reported covariance.
+    e = b.x[:2] - truth[:2]
+    assert e @ np.linalg.solve(b.P[:2, :2], e) < 16.0
+
+
+@pytest.mark.parametrize(("prior_yaw", "expect"), [(0.1, (21.0, 3.0, 0.0)),
+                                                   (math.pi - 0.1, (4.0, 4.0, math.pi))])
+def test_heading_prior_picks_the_rectangle_twin(rect_field: LikelihoodField, prior_yaw: float,
+                                                expect: tuple[float, float, float]) -> None:
+    truth = np.array([21.0, 3.0, 0.0])  # the paper's pose; its twin is (4, 4, π)
+    pf = ParticleEstimator(ImuDrivenPlanar(), 3000, np.random.default_rng(9), rect_field)
+    pf.global_init(RECT, prior_yaw, math.radians(10.0), n=20_000)
+    run_static(pf, RECT, truth, 5, np.random.default_rng(10))
+    x = pf.belief.x
+    assert np.hypot(x[0] - expect[0], x[1] - expect[1]) < 0.05
+    assert abs(float(wrap_angle(x[State.YAW] - expect[2]))) < math.radians(1.0)
+
+
+def test_kidnap_is_recovered_by_injection(l_field: LikelihoodField) -> None:
+    truth = np.array([7.0, 2.0, 0.3])
+    pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(11), l_field)
+    pf.global_init(L_POOL, truth[2], math.radians(3.0), n=10_000)
+    rng = np.random.default_rng(12)
+    assert run_static(pf, L_POOL, truth, 30, rng)[-1] < 0.05
+    kidnapped = np.array([2.5, 5.5, 0.3])  # 5.7 m away, same heading
+    errors = run_static(pf, L_POOL, kidnapped, 12, rng)
+    assert pf.counters["injections"] > 0
+    assert min(errors) < 0.05 and errors[-1] < 0.05, errors
+    first_ok = next(i for i, e in enumerate(errors) if e < 0.1)
+    assert first_ok <= 8, errors
+
+
+# ------------------------------------------------------------------------- measurement updates
+
+
+def _gaussian_pf(n: int, seed: int, x0: np.ndarray | None = None) -> ParticleEstimator:
+    P = np.diag([0.2, 0.2, 0.05, 0.05, 0.05, 0.02, 0.01, 0.01, 0.2]) ** 2
+    x = np.zeros(DIM) if x0 is None else x0
+    return ParticleEstimator(ImuDrivenPlanar(), n, np.random.default_rng(seed),
+                             belief=Belief(0, x + np.r_[5, 2, 0, 0, 0, 0, 0, 0, 1.0], P))
+
+
+def test_depth_update_matches_the_kalman_update() -> None:
+    pf = _gaussian_pf(40_000, 13)
+    prior = pf.belief
+    z, r = 1.3, 0.1
+    m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 9.0)
+    rep = pf.update(m)
+    assert rep.accepted
+    p0 = prior.P[State.Z, State.Z]
+    s = p0 + r * r
+    assert rep.nis == pytest.approx((z - prior.x[State.Z]) ** 2 / s, rel=0.05)
+    post_mean = prior.x[State.Z] + p0 / s * (z - prior.x[State.Z])
+    post_var = p0 * r * r / s
+    b = pf.belief
+    assert b.x[State.Z] == pytest.approx(post_mean, abs=4 * math.sqrt(post_var / 40_000) + 1e-3)
+    assert b.P[State.Z, State.Z] == pytest.approx(post_var, rel=0.05)
+
+
+def test_compass_update_and_gate() -> None:
+    pf = _gaussian_pf(20_000, 14)
+    model = CompassHeading(map_heading_rad=math.radians(30.0))
+    # The compass sees ψ + 30° + b: prior sd of the sum = hypot(0.05, 0.02).
+    z = math.radians(30.0) + 0.04
+    rep = pf.update(Measurement(0, np.array([z]), np.array([[0.01**2]]), model, "compass", 9.0))
+    assert rep.accepted and rep.innovation[0] == pytest.approx(0.04, abs=0.003)
+    b = pf.belief
+    assert b.x[State.YAW] + b.x[State.HDG_OFF] == pytest.approx(0.04, abs=0.005)
+    before = pf.particles
+    far = Measurement(0, np.array([z + 1.0]), np.array([[0.01**2]]), model, "compass", 9.0)
+    rep = pf.update(far)
+    assert not rep.accepted and "gate" in rep.reason and rep.nis > 9.0
+    np.testing.assert_array_equal(pf.particles, before)
+    assert pf.counters["rejected_gate"] == 1
+
+
+def test_bad_measurements_are_rejected_and_counted() -> None:
+    pf = _gaussian_pf(1000, 15)
+    before = pf.particles
+    bad = [Measurement(0, np.array([np.nan]), np.array([[0.01]]), DepthGauge(), "d", 9.0),
+           Measurement(0, np.array([1.0]), np.array([[-0.01]]), DepthGauge(), "d", 9.0),
+           Measurement(0, np.array([1.0, 2.0]), np.eye(2), DepthGauge(), "d", 9.0)]
+    for m in bad:
+        rep = pf.update(m)
+        assert not rep.accepted and rep.reason
+    assert pf.counters["rejected_nonfinite"] == 3
+    np.testing.assert_array_equal(pf.particles, before)
+
+
+# ------------------------------------------------------------------------- robustness
+
+
+def test_same_seed_same_result(l_field: LikelihoodField) -> None:
+    out = []
+    for _ in range(2):
+        pf = ParticleEstimator(ImuDrivenPlanar(), 500, np.random.default_rng(16), l_field)
+        pf.global_init(L_POOL, 0.3, 0.1, n=3000)
+        run_static(pf, L_POOL, np.array([7.0, 2.0, 0.3]), 3, np.random.default_rng(17), m=60)
+        out.append((pf.particles, pf.log_weights, pf.belief.x))
+    for a, b in zip(out[0], out[1], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_nan_points_and_particles_are_rejected_and_counted(l_field: LikelihoodField) -> None:
+    pf = ParticleEstimator(ImuDrivenPlanar(), 1000, np.random.default_rng(18), l_field)
+    pf.global_init(L_POOL, 0.3, 0.05)
+    pts = echoes(L_POOL, np.array([7.0, 2.0, 0.3]), 50, np.random.default_rng(19))
+    pts[::5] = np.nan
+    pts[1, 1] = np.inf
+    rep = pf.update_echoes(pts, pf.t_ns)
+    assert rep.accepted and pf.counters["rejected_points"] == len(pts[::5]) + 1
+    rep = pf.update_echoes(np.full((4, 2), np.nan), pf.t_ns)
+    assert not rep.accepted and "no finite" in rep.reason
+    assert pf.counters["echo_rejected"] == 1
+    # Particles: NaN rows handed in are dropped; rows that overflow in predict are replaced.
+    x = pf.particles
+    x[:10] = np.nan
+    x[10, State.VX] = 1e308  # finite but absurd
+    x[11:21, State.VX] = 5e5  # absurd only after a 10 s predict (x > 1e6 m)
+    pf.set_particles(x)
+    assert len(pf.particles) == 989 and pf.counters["rejected_particles"] == 11
+    pf.predict(MotionInput(np.array([0.1, 0.0]), 0.01), pf.t_ns + 10 * 10**9)
+    assert pf.counters["rejected_particles"] == 21
+    assert np.all(np.abs(pf.particles) < 1e6)
+    b = pf.belief
+    assert np.all(np.isfinite(b.x)) and np.all(np.linalg.eigvalsh(b.P) > 0)
+    # Every particle absurd after the step: it is refused, the cloud kept.
+    x = pf.particles
+    x[:, State.VX] = 5e5
+    pf.set_particles(x)
+    t = pf.t_ns
+    pf.predict(MotionInput.zero(), t + 10 * 10**9)
+    assert pf.counters["numerical"] == 1 and pf.t_ns == t
+    with pytest.raises(ValueError, match="none of the"):
+        pf.set_particles(np.full((5, DIM), np.nan))
+
+
+def test_bad_predicts_are_refused_and_counted() -> None:
+    pf = _gaussian_pf(500, 20)
+    pf.predict(MotionInput.zero(), 10**9)
+    before = pf.particles
+    pf.predict(MotionInput.zero(), 5 * 10**8)  # backwards
+    pf.predict(MotionInput.zero(), 10**9)  # same time
+    pf.predict(MotionInput(np.array([np.nan, 0.0]), 0.0), 2 * 10**9)
+    c = pf.counters
+    assert (c["time_backwards"], c["zero_dt"], c["bad_input"]) == (1, 1, 1)
+    np.testing.assert_array_equal(pf.particles, before)
+    # A multi-second gap is allowed and only widens the cloud.
+    p0 = pf.belief.P
+    pf.predict(MotionInput.zero(), 6 * 10**9)
+    assert pf.belief.P[State.X, State.X] > p0[State.X, State.X]
+
+
+def test_predict_moves_the_cloud_like_the_motion_model() -> None:
+    pf = _gaussian_pf(20_000, 21)
+    m = ImuDrivenPlanar()
+    u = MotionInput(np.array([0.2, 0.1]), 0.1)
+    mean_before = pf.belief.x
+    pf.predict(u, 10**9)
+    expected = m.f(mean_before, u, 1.0)
+    b = pf.belief
+    # The model is nearly linear over the cloud: the mean follows f(mean) to MC precision.
+    assert np.allclose(b.x[:2], expected[:2], atol=0.01)
+    assert b.x[State.YAW] == pytest.approx(expected[State.YAW], abs=0.002)
+
+
+def test_reset_init_from_and_snapshot(l_field: LikelihoodField) -> None:
+    pf = ParticleEstimator(ImuDrivenPlanar(), 1000, np.random.default_rng(22), l_field)
+    with pytest.raises(RuntimeError, match="not initialised"):
+        _ = pf.belief
+    P = np.diag([0.1, 0.1, 0.02, 0.05, 0.05, 0.01, 0.01, 0.01, 0.1]) ** 2
+    b0 = Belief(123, np.r_[3.0, 2.0, 0.5, 0, 0, 0, 0, 0, 1.0], P)
+    pf.reset(b0)
+    assert pf.resets == 1 and pf.t_ns == 123
+    assert np.allclose(pf.belief.x, b0.x, atol=4 * np.sqrt(np.diag(P) / 1000) + 1e-9)
+    snap = pf.snapshot()
+    pf.predict(MotionInput(np.array([0.3, 0.0]), 0.2), 10**9)
+    pf.restore(snap)
+    np.testing.assert_array_equal(pf.particles, snap.particles)
+    assert pf.t_ns == 123
