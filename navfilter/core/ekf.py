@@ -20,7 +20,7 @@ Guards: a step that would leave a non-finite state or a covariance that is not s
 definite is undone and counted (``counters["numerical"]``); the estimator never hands out such a
 belief. A predict to a time not after the current one is refused and counted
 (``"time_backwards"``, or ``"zero_dt"`` for a repeated time stamp, which is harmless); a
-non-finite input is refused and counted (``"bad_input"``). A long gap is allowed: ``Q`` grows with
+non-finite or absurd input is refused and counted (``"bad_input"``). A long gap is allowed: ``Q`` grows with
 ``Δt``.
 """
 
@@ -102,6 +102,9 @@ class EkfEstimator:
         The motion model (``f``, ``F``, ``Q``).
     belief
         Initial belief.
+    max_accel_mps2, max_rate_rad_s, max_vz_mps
+        Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
+        input rather than integrated.
 
     Attributes
     ----------
@@ -110,8 +113,19 @@ class EkfEstimator:
         and resets (a copy via :attr:`counters`).
     """
 
-    def __init__(self, motion: ImuDrivenPlanar, belief: Belief) -> None:
+    def __init__(
+        self,
+        motion: ImuDrivenPlanar,
+        belief: Belief,
+        *,
+        max_accel_mps2: float = 50.0,
+        max_rate_rad_s: float = 10.0,
+        max_vz_mps: float = 10.0,
+    ) -> None:
         self.motion = motion
+        self.max_accel_mps2 = max_accel_mps2
+        self.max_rate_rad_s = max_rate_rad_s
+        self.max_vz_mps = max_vz_mps
         self._kf = _NonlinearEKF()
         self._kf.motion = motion
         self._counters = dict.fromkeys(_COUNTERS, 0)
@@ -158,7 +172,10 @@ class EkfEstimator:
         if t_ns <= self._t_ns:
             self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
             return self.belief
-        if not u.finite:
+        a = u.accel_body_mps2
+        if not (u.finite and abs(a[0]) <= self.max_accel_mps2 and abs(a[1]) <= self.max_accel_mps2
+                and abs(u.yaw_rate_rad_s) <= self.max_rate_rad_s
+                and abs(u.vz_mps) <= self.max_vz_mps):
             self._counters["bad_input"] += 1
             return self.belief
         dt = (t_ns - self._t_ns) * 1e-9
@@ -167,8 +184,10 @@ class EkfEstimator:
         kf.F = self.motion.F(x0, u, dt)
         kf.Q = self.motion.Q(x0, u, dt)
         kf.dt_s = dt
-        kf.predict(u=u)
-        if not self._accept_step(x0, P0):
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
+            kf.predict(u=u)
+            ok = self._accept_step(x0, P0)
+        if not ok:
             self._counters["numerical"] += 1
             return self.belief
         self._t_ns = t_ns
@@ -210,9 +229,11 @@ class EkfEstimator:
         if nis > m.gate_chi2:
             return self._reject(m, "rejected_gate",
                                 f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
-        kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: z_hat, R=R,
-                  residual=model.residual)
-        if not self._accept_step(x0, P0):
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
+            kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: z_hat, R=R,
+                      residual=model.residual)
+            ok = self._accept_step(x0, P0)
+        if not ok:
             return self._reject(m, "rejected_numerical",
                                 "update gave a non-finite state or a covariance that is not SPD",
                                 y, S, nis)
