@@ -115,7 +115,7 @@ def test_f_is_vectorised_over_particles() -> None:
     out = m.f(X, u, 0.04)
     assert out.shape == X.shape
     for i in range(0, 50, 7):
-        np.testing.assert_array_equal(out[i], m.f(X[i], u, 0.04))
+        np.testing.assert_allclose(out[i], m.f(X[i], u, 0.04), rtol=0, atol=1e-12)
 
 
 def test_f_without_damping_is_the_constant_acceleration_step() -> None:

@@ -90,7 +90,8 @@ def _small_nis(y: NDArray[np.float64], S: NDArray[np.float64]) -> float:
 
 
 def _wrap_angles(x: NDArray[np.float64]) -> None:
-    x[_ANG] = np.pi - np.mod(np.pi - x[_ANG], 2.0 * np.pi)
+    for i in _ANG:  # to (−π, π], as sonar.geometry.wrap_angle; floats beat fancy indexing here
+        x[i] = math.pi - (math.pi - float(x[i])) % (2.0 * math.pi)
 
 
 class EkfEstimator:
@@ -129,6 +130,8 @@ class EkfEstimator:
         self._kf = _NonlinearEKF()
         self._kf.motion = motion
         self._counters = dict.fromkeys(_COUNTERS, 0)
+        self._q_dt = math.nan
+        self._q = np.zeros((DIM, DIM))
         self._set(belief)
 
     # State -------------------------------------------------------------------------------
@@ -182,7 +185,10 @@ class EkfEstimator:
         kf = self._kf
         x0, P0 = kf.x, kf.P
         kf.F = self.motion.F(x0, u, dt)
-        kf.Q = self.motion.Q(x0, u, dt)
+        # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
+        if dt != self._q_dt or self.motion.Q_DEPENDS_ON_STATE:
+            self._q, self._q_dt = self.motion.Q(x0, u, dt), dt
+        kf.Q = self._q
         kf.dt_s = dt
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
@@ -202,19 +208,16 @@ class EkfEstimator:
         model = m.model
         k = model.dim
         z, R = m.z, m.R
-        nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
+        bad = ""
         if z.shape != (k,) or R.shape != (k, k):
-            return self._reject(m, "rejected_nonfinite",
-                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)", nan_y,
-                                nan_s, math.nan)
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-            return self._reject(m, "rejected_nonfinite",
-                                f"non-finite measurement z={z.tolist()} R={R.tolist()}", nan_y,
-                                nan_s, math.nan)
-        if not _small_spd(R):
-            return self._reject(m, "rejected_nonfinite",
-                                f"R is not symmetric positive definite: {R.tolist()}", nan_y,
-                                nan_s, math.nan)
+            bad = f"shape: z {z.shape}, R {R.shape}, model needs ({k},)"
+        elif not (np.isfinite(z).all() and np.isfinite(R).all()):
+            bad = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
+        elif not _small_spd(R):
+            bad = f"R is not symmetric positive definite: {R.tolist()}"
+        if bad:
+            return self._reject(m, "rejected_nonfinite", bad, np.full(k, np.nan),
+                                np.full((k, k), np.nan), math.nan)
         kf = self._kf
         x0, P0 = kf.x, kf.P
         H = model.jacobian(x0)

@@ -57,6 +57,10 @@ __all__ = [
 _X, _Y, _YAW, _HDG, _Z = State.X, State.Y, State.YAW, State.HDG_OFF, State.Z
 
 
+_TWO_PI = 2.0 * math.pi
+_TWO_PI_HALF = math.pi
+
+
 def _wrap(a: NDArray[np.float64]) -> NDArray[np.float64]:
     """Wrap to (−π, π] (same convention as ``sonar.geometry.wrap_angle``)."""
     return np.asarray(np.pi - np.mod(np.pi - a, 2.0 * np.pi), dtype=np.float64)
@@ -66,8 +70,12 @@ def wrap_residual(
     z: ArrayLike, z_hat: ArrayLike, angular: tuple[bool, ...]
 ) -> NDArray[np.float64]:
     """``z − ẑ`` with the ``angular`` components wrapped to (−π, π]; broadcasts over ``ẑ``."""
-    r = np.asarray(z, dtype=np.float64) - np.asarray(z_hat, dtype=np.float64)
-    if any(angular):
+    r = np.subtract(z, z_hat, dtype=np.float64)
+    if r.ndim == 1:  # the EKF's hot path: Python floats are faster than array indexing here
+        for i, a in enumerate(angular):
+            if a:
+                r[i] = _TWO_PI_HALF - (_TWO_PI_HALF - float(r[i])) % _TWO_PI
+    elif any(angular):
         idx = [i for i, a in enumerate(angular) if a]
         r[..., idx] = _wrap(r[..., idx])
     return r
@@ -167,6 +175,10 @@ class CornerBody(_ModelBase):
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
         mx, my = self.map_xy_m
+        if x.ndim == 1:
+            c1, s1 = math.cos(float(x[_YAW])), math.sin(float(x[_YAW]))
+            dx1, dy1 = float(mx) - float(x[_X]), float(my) - float(x[_Y])
+            return np.array([c1 * dx1 + s1 * dy1, -s1 * dx1 + c1 * dy1])
         c, s = np.cos(x[..., _YAW]), np.sin(x[..., _YAW])
         dx = mx - x[..., _X]
         dy = my - x[..., _Y]
@@ -220,6 +232,10 @@ class WallLine(_ModelBase):
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
         nx, ny = math.cos(self.normal_rad), math.sin(self.normal_rad)
+        if x.ndim == 1:
+            a1 = self.normal_rad - float(x[_YAW])
+            return np.array([self.distance_m - nx * float(x[_X]) - ny * float(x[_Y]),
+                             _TWO_PI_HALF - (_TWO_PI_HALF - a1) % _TWO_PI])
         d = self.distance_m - nx * x[..., _X] - ny * x[..., _Y]
         a = _wrap(self.normal_rad - x[..., _YAW])
         return np.stack([d, a], axis=-1)

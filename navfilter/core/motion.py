@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -93,12 +94,9 @@ class MotionInput:
     @property
     def finite(self) -> bool:
         """Whether the input is usable: shape (2,) and every value finite."""
-        return bool(
-            self.accel_body_mps2.shape == (2,)
-            and np.all(np.isfinite(self.accel_body_mps2))
-            and math.isfinite(self.yaw_rate_rad_s)
-            and math.isfinite(self.vz_mps)
-        )
+        a = self.accel_body_mps2
+        return (a.shape == (2,) and math.isfinite(float(a[0])) and math.isfinite(float(a[1]))
+                and math.isfinite(self.yaw_rate_rad_s) and math.isfinite(self.vz_mps))
 
     @staticmethod
     def zero() -> MotionInput:
@@ -175,6 +173,9 @@ class ImuDrivenPlanar:
         Sensor noise and model parameters.
     """
 
+    Q_DEPENDS_ON_STATE: ClassVar[bool] = False
+    """``Q`` depends on ``Δt`` only (not on ``x`` or ``u``): estimators may reuse it."""
+
     def __init__(self, noise: ImuMotionNoise | None = None) -> None:
         self.noise = noise if noise is not None else ImuMotionNoise()
 
@@ -186,6 +187,8 @@ class ImuDrivenPlanar:
         x = np.asarray(x, dtype=np.float64)
         decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
         r = u.yaw_rate_rad_s
+        if x.ndim == 1:
+            return self._f_one(x, u, dt_s, decay, phi1, phi2)
         psi_m = x[..., _YAW] + 0.5 * r * dt_s
         c, s = np.cos(psi_m), np.sin(psi_m)
         ab = u.accel_body_mps2
@@ -203,6 +206,30 @@ class ImuDrivenPlanar:
         out[..., _HDG] = np.pi - np.mod(np.pi - x[..., _HDG], 2.0 * np.pi)
         out[..., _Z] = x[..., _Z] + u.vz_mps * dt_s
         return out
+
+    @staticmethod
+    def _f_one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,
+               phi2: float) -> NDArray[np.float64]:
+        """``f`` for one state with Python floats: the EKF's hot path, same equations."""
+        px, py, yaw, vx, vy, hdg, bax, bay, z = x.tolist()
+        r = u.yaw_rate_rad_s
+        psi_m = yaw + 0.5 * r * dt_s
+        c, s = math.cos(psi_m), math.sin(psi_m)
+        ab = u.accel_body_mps2
+        ex, ey = float(ab[0]) - bax, float(ab[1]) - bay
+        amx, amy = c * ex - s * ey, s * ex + c * ey
+        pi, tau = math.pi, 2.0 * math.pi
+        return np.array([
+            px + phi1 * vx + phi2 * amx,
+            py + phi1 * vy + phi2 * amy,
+            pi - (pi - (yaw + r * dt_s)) % tau,
+            decay * vx + phi1 * amx,
+            decay * vy + phi1 * amy,
+            pi - (pi - hdg) % tau,
+            bax,
+            bay,
+            z + u.vz_mps * dt_s,
+        ])
 
     def F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
         """Analytic Jacobian ``∂f/∂x`` at ``x`` (``(DIM,)``), shape ``(DIM, DIM)``."""
