@@ -203,7 +203,11 @@ class EkfEstimator:
     # Update ------------------------------------------------------------------------------
 
     def update(self, m: Measurement) -> UpdateReport:
-        """Apply ``m`` if it is finite and inside its gate; the report says what happened."""
+        """Apply ``m`` if it is finite and inside its gate; the report says what happened.
+
+        The update is applied to the current belief: the caller predicts to ``m.t_ns`` first
+        (the fusion layer's scheduler does, and rewinds for delayed measurements).
+        """
         self._counters["updates"] += 1
         model = m.model
         k = model.dim
