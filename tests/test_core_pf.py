@@ -123,7 +123,8 @@ def test_log_likelihood_peaks_at_the_true_pose(l_field: LikelihoodField) -> None
 def test_log_likelihood_floor_outside_grid_and_bad_values(l_field: LikelihoodField) -> None:
     pts = np.array([[1.0, 0.0], [np.nan, 1.0], [0.0, np.inf], [2.0, 0.5]])
     before = l_field.rejected_points
-    ll = l_field.log_likelihood(pts, np.array([[1e6, 1e6, 0.0], [np.nan, 0, 0], [1e300, -1e300, 1]]))
+    poses = np.array([[1e6, 1e6, 0.0], [np.nan, 0, 0], [1e300, -1e300, 1]])
+    ll = l_field.log_likelihood(pts, poses)
     assert l_field.rejected_points - before == 2
     assert ll[0] == pytest.approx(2 * l_field.log_floor, abs=1e-5)
     assert ll[1] == -np.inf  # a non-finite particle explains nothing
@@ -260,11 +261,16 @@ def _gaussian_pf(n: int, seed: int, x0: np.ndarray | None = None) -> ParticleEst
                              belief=Belief(0, x + np.r_[5, 2, 0, 0, 0, 0, 0, 0, 1.0], P))
 
 
-def test_depth_update_matches_the_kalman_update() -> None:
-    pf = _gaussian_pf(40_000, 13)
+@pytest.mark.parametrize("r", [0.1, 0.003])
+def test_depth_update_matches_the_kalman_update(r: float) -> None:
+    """Linear-Gaussian case: the PF's posterior is the Kalman one. With r = 3 mm against a 20 cm
+    prior spread only ~1.5 % of the particles lie inside the likelihood: progressive correction
+    (several stages) is what keeps the posterior mean and variance right."""
+    n = 20_000
+    pf = _gaussian_pf(n, 13)
     prior = pf.belief
-    z, r = 1.3, 0.1
-    m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 9.0)
+    z = 1.3
+    m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 1e6)
     rep = pf.update(m)
     assert rep.accepted
     p0 = prior.P[State.Z, State.Z]
@@ -273,8 +279,10 @@ def test_depth_update_matches_the_kalman_update() -> None:
     post_mean = prior.x[State.Z] + p0 / s * (z - prior.x[State.Z])
     post_var = p0 * r * r / s
     b = pf.belief
-    assert b.x[State.Z] == pytest.approx(post_mean, abs=4 * math.sqrt(post_var / 40_000) + 1e-3)
-    assert b.P[State.Z, State.Z] == pytest.approx(post_var, rel=0.05)
+    assert abs(b.x[State.Z] - post_mean) < 0.1 * math.sqrt(post_var)
+    # Roughening adds ≈ 4 % variance per resampling stage.
+    assert 0.9 < b.P[State.Z, State.Z] / post_var < 1.2
+    assert pf.last_stages == (1 if r > 0.05 else pytest.approx(3, abs=1))
 
 
 def test_compass_update_and_gate() -> None:

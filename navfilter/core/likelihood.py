@@ -155,7 +155,9 @@ class LikelihoodField:
         if self.max_points is not None and self.max_points < 1:
             raise ValueError(f"max_points must be ≥ 1 or None, got {self.max_points!r}")
         if self.interpolation not in ("bilinear", "nearest"):
-            raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {self.interpolation!r}")
+            raise ValueError(
+                f"interpolation must be 'bilinear' or 'nearest', got {self.interpolation!r}"
+            )
 
         h = self.resolution_m
         segs = self.pool.segments_m
@@ -165,7 +167,9 @@ class LikelihoodField:
         hi = segs.reshape(-1, 2).max(axis=0) + margin
         shape = np.ceil((hi - lo) / h).astype(int) + 1
         if int(shape[0]) * int(shape[1]) > 50_000_000:
-            raise ValueError(f"likelihood grid of {shape} nodes is too large; raise resolution_m={h}")
+            raise ValueError(
+                f"likelihood grid of {shape} nodes is too large; raise resolution_m={h}"
+            )
         self.origin_m: NDArray[np.float64] = lo
         """Map position of node ``(0, 0)`` (m)."""
         self.shape: tuple[int, int] = (int(shape[0]), int(shape[1]))
@@ -205,7 +209,8 @@ class LikelihoodField:
         v[:2, :] = v[-2:, :] = v[:, :2] = v[:, -2:] = self.log_floor
         self._flat = np.ascontiguousarray(v.ravel())
         a = v[:-1, :-1]
-        patches = np.stack([a, v[:-1, 1:] - a, v[1:, :-1] - a, v[1:, 1:] - v[1:, :-1] - v[:-1, 1:] + a], -1)
+        d = v[1:, 1:] - v[1:, :-1] - v[:-1, 1:] + a
+        patches = np.stack([a, v[:-1, 1:] - a, v[1:, :-1] - a, d], -1)
         self._patches = np.ascontiguousarray(patches.reshape(-1, 4))
 
     # ------------------------------------------------------------------ per-point queries
@@ -274,7 +279,9 @@ class LikelihoodField:
             q = q[np.linspace(0, len(q) - 1, self.max_points).round().astype(np.intp)]
         return q
 
-    def log_likelihood(self, points_body_m: ArrayLike, particles_xyyaw: ArrayLike) -> NDArray[np.float64]:
+    def log_likelihood(
+        self, points_body_m: ArrayLike, particles_xyyaw: ArrayLike
+    ) -> NDArray[np.float64]:
         """Tempered log-likelihood of the echo points for every particle pose.
 
         Parameters
@@ -321,9 +328,10 @@ class LikelihoodField:
         rows = max(1, _CHUNK_ELEMENTS // len(pts))
         for lo in range(0, n, rows):
             hi = min(n, lo + rows)
-            a = np.concatenate(
-                [np.stack([c[lo:hi], -s[lo:hi], ox[lo:hi]], 1), np.stack([s[lo:hi], c[lo:hi], oy[lo:hi]], 1)]
-            ).astype(np.float32)  # (2n, 3)
+            a = np.concatenate([
+                np.stack([c[lo:hi], -s[lo:hi], ox[lo:hi]], 1),
+                np.stack([s[lo:hi], c[lo:hi], oy[lo:hi]], 1),
+            ]).astype(np.float32)  # (2n, 3)
             out[lo:hi] = self._sum_lookup(a @ b, hi - lo)
         out /= self.tempering_k
         out[~finite] = -np.inf

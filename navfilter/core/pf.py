@@ -35,18 +35,38 @@ echoes). Echo updates also drive the recovery (below). Their report has no innov
 arrays, ``nis`` NaN); the per-point mean log-likelihood and ``w_fast / w_slow`` are in its reason
 and in :attr:`ParticleEstimator.echo_quality`.
 
+Both updates apply their log-likelihood by *progressive correction* (Musso, Oudjane & Le Gland
+2001; the annealed PF's schedule chosen adaptively): when the whole update would leave
+``ESS < progressive_ess · N``, it is split into stages ``ℓ += β_s L``, ``Σ β_s = 1``, each ``β_s``
+the largest (bisection) that keeps the ESS at that level, with a resampling and roughening
+between stages and ``L`` re-evaluated on the moved particles. A likelihood far sharper than the
+cloud (100 echoes at σ = 10 cm against a cloud spread over the pool, a 1 cm depth reading
+against a 20 cm spread) then pulls the particles in instead of selecting the single nearest
+one; measured on global localisation in the L-shaped pool, a single-stage update left the yaw
+stuck 1.6° off with a 1 mrad spread. A converged cloud needs one stage (sometimes two), so the
+cost is paid while converging: at most ``max_stages`` evaluations per update.
+
 Resampling
 ----------
 When ``ESS = 1 / Σ w_i² < resample_threshold · N``: systematic resampling (one uniform offset,
 ``N`` equally spaced positions on the weight CDF). It is filterpy's
 ``filterpy.monte_carlo.systematic_resample`` re-implemented with ``np.searchsorted`` and the
 injected generator because filterpy's draws from numpy's *global* RNG (no seed control), runs a
-Python loop (milliseconds at 10 000 particles) and can index past the end when round-off leaves
-the weight sum below the last position; the tests check both give the same indices for the same
-offset. After resampling the copies are *roughened* (Gordon et al. 1993) with independent
-Gaussian jitter per state, ``σ_j = max(roughening · std_j, jitter_floor_j)``, ``std_j`` the
-cloud's spread: a 0.1 fraction inflates the variance by 1 % per resampling, the floors (2 mm,
-0.05°, 1 mm/s) keep duplicates apart when the cloud has collapsed onto a few particles.
+Python loop (milliseconds at 10 000 particles) and raises ``IndexError`` when round-off leaves the
+CDF's last entry below the last position (an offset within ``~N·1e-16`` of 1: rare, but seen
+when forced); the tests check both give the same indices for the same offset.
+
+After resampling the copies are *roughened* (the regularised PF of Musso, Oudjane & Le Gland
+2001, Gordon et al. 1993's roughening with the cloud's covariance): ``x_i += h L ε_i + f ⊙ η_i``,
+``L Lᵀ = Ĉ`` the covariance of the resampled cloud over all states, ``ε_i, η_i ~ N(0, I)``.
+Keeping the correlations matters: a yaw error trades against a position shift along the
+likelihood's ridge, and independent per-state jitter could not follow it (measured: clouds stuck
+1.4° off after a kidnap with per-state jitter, none with the full covariance). ``h =
+roughening`` (default 0.2: the variance grows by 4 % per resampling, well below the optimal
+Gaussian kernel's ``h ≈ 0.33`` for 3 effective dimensions at N = 2000, which over-smooths); the
+floors ``f`` (2 mm, 0.05°, 1 mm/s) keep duplicates apart when the cloud has collapsed.
+(Capping each state's width for spread-out, multi-modal clouds was tried and measured slower to
+converge and to recover, so the kernel is the plain global one.)
 
 Recovery (augmented MCL, Thrun et al., *Probabilistic Robotics* §8.3.5)
 -----------------------------------------------------------------------
@@ -159,7 +179,8 @@ def _weighted_mean_cov(
 
 
 def _sqrt_psd(Q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``L`` with ``L Lᵀ = Q`` for a symmetric positive semi-definite ``Q`` (eigen; negatives → 0)."""
+    """``L`` with ``L Lᵀ = Q`` for a symmetric positive semi-definite ``Q`` (eigen, negative
+    eigenvalues clipped to 0)."""
     vals, vecs = np.linalg.eigh(0.5 * (Q + Q.T))
     return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
 
@@ -194,7 +215,8 @@ class ParticleEstimator:
     resample_threshold
         Resample when ``ESS < resample_threshold · N``.
     roughening
-        Jitter after resampling as a fraction of each state's spread.
+        Kernel width ``h`` of the jitter after resampling, as a fraction of the cloud's
+        covariance square root (correlations kept).
     jitter_floor
         Minimum jitter per state ``(DIM,)`` (state units); default 2 mm, 0.05°, 1 mm/s.
     alpha_slow, alpha_fast
@@ -220,7 +242,7 @@ class ParticleEstimator:
         *,
         belief: Belief | None = None,
         resample_threshold: float = 0.5,
-        roughening: float = 0.1,
+        roughening: float = 0.2,
         jitter_floor: ArrayLike | None = None,
         alpha_slow: float = 0.02,
         alpha_fast: float = 0.3,
@@ -235,7 +257,9 @@ class ParticleEstimator:
         if not 0.0 < resample_threshold <= 1.0:
             raise ValueError(f"resample_threshold must lie in (0, 1], got {resample_threshold!r}")
         if not (0.0 < alpha_slow < alpha_fast <= 1.0):
-            raise ValueError(f"need 0 < alpha_slow < alpha_fast ≤ 1, got {alpha_slow!r}, {alpha_fast!r}")
+            raise ValueError(
+                f"need 0 < alpha_slow < alpha_fast ≤ 1, got {alpha_slow!r}, {alpha_fast!r}"
+            )
         if not (0.0 <= min_injection_fraction <= max_injection_fraction <= 1.0):
             raise ValueError(
                 f"need 0 ≤ min_injection_fraction ≤ max_injection_fraction ≤ 1, got "
@@ -256,7 +280,9 @@ class ParticleEstimator:
         else:
             floor = np.asarray(jitter_floor, dtype=np.float64).reshape(-1)
             if floor.shape != (DIM,) or not np.all(np.isfinite(floor)) or np.any(floor < 0):
-                raise ValueError(f"jitter_floor must be {DIM} finite values ≥ 0, got {floor.tolist()}")
+                raise ValueError(
+                    f"jitter_floor must be {DIM} finite values ≥ 0, got {floor.tolist()}"
+                )
         self.jitter_floor = floor
         self.alpha_slow = float(alpha_slow)
         self.alpha_fast = float(alpha_fast)
@@ -292,7 +318,9 @@ class ParticleEstimator:
 
     def _require(self) -> None:
         if not self.initialised:
-            raise RuntimeError("ParticleEstimator is not initialised: call init_from() or global_init()")
+            raise RuntimeError(
+                "ParticleEstimator is not initialised: call init_from() or global_init()"
+            )
 
     @property
     def particles(self) -> NDArray[np.float64]:
@@ -340,8 +368,11 @@ class ParticleEstimator:
             self._heading_prior = None
             return
         if not (math.isfinite(yaw_rad) and math.isfinite(sigma_rad) and sigma_rad >= 0):
-            raise ValueError(f"heading prior must be finite with sigma ≥ 0, got {yaw_rad!r}, {sigma_rad!r}")
-        self._heading_prior = (float(np.pi - np.mod(np.pi - yaw_rad, 2 * np.pi)), float(sigma_rad) ** 2)
+            raise ValueError(
+                f"heading prior must be finite with sigma ≥ 0, got {yaw_rad!r}, {sigma_rad!r}"
+            )
+        yaw = float(np.pi - np.mod(np.pi - yaw_rad, 2 * np.pi))
+        self._heading_prior = (yaw, float(sigma_rad) ** 2)
 
     @property
     def belief(self) -> Belief:
@@ -454,7 +485,8 @@ class ParticleEstimator:
         """
         values = (heading_prior_rad, heading_sigma_rad, map_heading_rad, heading_offset_rad,
                   heading_offset_sigma_rad)
-        if not all(math.isfinite(v) for v in values) or heading_sigma_rad < 0 or heading_offset_sigma_rad < 0:
+        sigmas_ok = heading_sigma_rad >= 0 and heading_offset_sigma_rad >= 0
+        if not (all(math.isfinite(v) for v in values) and sigmas_ok):
             raise ValueError(f"global_init needs finite headings and sigmas ≥ 0, got {values}")
         n = self.n_particles if n is None else int(n)
         if n < 2:
@@ -556,10 +588,12 @@ class ParticleEstimator:
         nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
         if z.shape != (k,) or R.shape != (k, k):
             return self._reject(m, "rejected_nonfinite",
-                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)", nan_y, nan_s)
+                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)",
+                                nan_y, nan_s)
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
             return self._reject(m, "rejected_nonfinite",
-                                f"non-finite measurement z={z.tolist()} R={R.tolist()}", nan_y, nan_s)
+                                f"non-finite measurement z={z.tolist()} R={R.tolist()}",
+                                nan_y, nan_s)
         try:
             np.linalg.cholesky(R)
             if not np.allclose(R, R.T, rtol=1e-9, atol=0.0):
@@ -581,12 +615,15 @@ class ParticleEstimator:
         except np.linalg.LinAlgError:
             nis = math.nan
         if not math.isfinite(nis):
-            return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD", y, S, nis)
+            return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD",
+                                y, S, nis)
         if nis > m.gate_chi2:
-            return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
+            return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
+                                y, S, nis)
         ll = np.asarray(model.log_likelihood(z, R, self._x), dtype=np.float64)
         if not self._progressive(ll, lambda x: np.asarray(model.log_likelihood(z, R, x))):
-            return self._reject(m, "rejected_numerical", "no particle has a finite likelihood", y, S, nis)
+            return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
+                                y, S, nis)
         self._maybe_resample(inject=0)
         self._counters["accepted"] += 1
         return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
@@ -597,7 +634,9 @@ class ParticleEstimator:
         """
         self._require()
         if self.field is None:
-            raise RuntimeError("update_echoes needs a LikelihoodField (ParticleEstimator(field=...))")
+            raise RuntimeError(
+                "update_echoes needs a LikelihoodField (ParticleEstimator(field=...))"
+            )
         empty_y, empty_s = np.zeros(0), np.zeros((0, 0))
         before = self.field.rejected_points
         try:
@@ -608,13 +647,16 @@ class ParticleEstimator:
         self._counters["rejected_points"] += self.field.rejected_points - before
         if len(pts) == 0:
             self._counters["echo_rejected"] += 1
-            return UpdateReport(t_ns, "echoes", False, "no finite echo points", empty_y, empty_s, math.nan)
+            return UpdateReport(t_ns, "echoes", False, "no finite echo points", empty_y, empty_s,
+                                math.nan)
         self._counters["echo_updates"] += 1
         ll = self.field.log_likelihood(pts, self._x)
         # Recovery statistic: weighted mean of the per-point geometric-mean likelihood.
         per_point = ll * (self.field.tempering_k / len(pts))
         finite = np.isfinite(per_point)
-        w_avg = float(np.exp(logsumexp(self._logw[finite] + per_point[finite]))) if np.any(finite) else 0.0
+        w_avg = 0.0
+        if np.any(finite):
+            w_avg = float(np.exp(logsumexp(self._logw[finite] + per_point[finite])))
         field = self.field
         if not self._progressive(ll, lambda x: field.log_likelihood(pts, x)):
             self._counters["echo_rejected"] += 1
@@ -741,9 +783,10 @@ class ParticleEstimator:
         """Systematic resampling to ``n`` equally weighted particles, then roughening."""
         idx = systematic_resample(np.exp(self._logw), n, self.rng)
         x = self._x[idx]
-        _, _, e = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
-        sigma = np.maximum(self.roughening * e.std(axis=0), self.jitter_floor)
-        x += self.rng.standard_normal(x.shape) * sigma
+        _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
+        L = _sqrt_psd(cov)
+        x += self.roughening * (self.rng.standard_normal(x.shape) @ L.T)
+        x += self.rng.standard_normal(x.shape) * self.jitter_floor
         self._x = wrap_state(x)
         self._logw = np.full(n, -math.log(n))
         self._counters["resamples"] += 1
