@@ -1,0 +1,161 @@
+"""Sensor samples and sonar features → :class:`~navfilter.core.measurement.Measurement`\\ s.
+
+Compass
+-------
+The autopilot's ATTITUDE yaw is north-referenced; with the map's heading ``map_heading_rad`` and
+the compass offset state ``b_ψ`` it is ``yaw_compass = ψ + map_heading_rad + b_ψ``
+(:class:`~navfilter.core.measurement.CompassHeading`). Its noise ``R = σ_c²`` is the *white* part
+of the compass error only: the slowly varying offset (declination, hard iron, the vehicle's own
+field) is the state ``b_ψ``, so ``σ_c`` is the sample-to-sample scatter, and the samples are
+decimated to a modest rate (``compass_period_s``) because the autopilot's yaw is itself a filtered
+signal whose consecutive samples are strongly correlated: feeding every 25–50 Hz sample as
+independent would claim far more information than there is.
+
+Depth
+-----
+``DepthSample.depth_m`` → :class:`~navfilter.core.measurement.DepthGauge`, ``R = σ_z²``.
+
+Sonar
+-----
+Walls and corners of one de-skewed sector are expressed in the body frame at the sector's
+reference time; they are stamped with that time (:func:`stamp_extraction`, replacing each
+feature's own mean ping time, which no longer describes the frame they are in) and matched to the
+map by :func:`navfilter.core.association.associate` against the belief at that time. Each wall's
+noise is the extractor's covariance of ``(d, α)`` plus a floor ``diag(σ_d², σ_α²)``
+(:func:`inflate_extraction`) for what the line fit does not see: de-skew error, range bias,
+the beam's footprint on a wall that is not perfectly straight.
+
+De-skew and velocity
+--------------------
+The de-skew moves every ping's echoes by the estimated motion since the reference time, so a
+velocity error ``δv`` bends the fitted wall by ``G δv`` (``G`` from
+:func:`navfilter.fusion.deskew.wall_velocity_sensitivity`). :class:`DeskewedWall` keeps that in
+the model instead of hiding it in the noise::
+
+    h(x) = h_wall(x) + G (v0 − v),      ∂h/∂v = −G
+
+with ``v0`` the velocity the de-skew used. The update then corrects the velocity along with the
+pose, and its innovation covariance ``S`` carries the velocity's share ``G P_vv Gᵀ``, so a wall
+seen while the velocity is still uncertain is neither over-trusted nor rejected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from imu.decode import AttitudeSample, DepthSample
+from navfilter.core.measurement import (
+    CompassHeading,
+    DepthGauge,
+    Measurement,
+    WallLine,
+    gaussian_log_likelihood,
+    wrap_residual,
+)
+from navfilter.core.state import State
+from sonar.features import Extraction
+
+__all__ = [
+    "DeskewedWall",
+    "compass_measurement",
+    "depth_measurement",
+    "inflate_extraction",
+    "stamp_extraction",
+]
+
+
+def compass_measurement(
+    sample: AttitudeSample, map_heading_rad: float, sigma_rad: float, gate_chi2: float
+) -> Measurement:
+    """The compass yaw of ``sample`` as a :class:`CompassHeading` measurement at its time."""
+    return Measurement(sample.t_ns, np.array([sample.yaw_rad]), np.array([[sigma_rad**2]]),
+                       CompassHeading(map_heading_rad), "compass", gate_chi2)
+
+
+def depth_measurement(sample: DepthSample, sigma_m: float, gate_chi2: float) -> Measurement:
+    """The pressure depth of ``sample`` as a :class:`DepthGauge` measurement at its time."""
+    return Measurement(sample.t_ns, np.array([sample.depth_m]), np.array([[sigma_m**2]]),
+                       DepthGauge(), "depth", gate_chi2)
+
+
+def stamp_extraction(ext: Extraction, t_ns: int) -> Extraction:
+    """The same features, every wall and corner stamped with ``t_ns`` (module docstring)."""
+    walls = tuple(dataclasses.replace(w, t_ns=int(t_ns)) for w in ext.walls)
+    corners = tuple(dataclasses.replace(c, t_ns=int(t_ns)) for c in ext.corners)
+    return dataclasses.replace(ext, walls=walls, corners=corners)
+
+
+def inflate_extraction(
+    ext: Extraction, wall_sigma_m: float, wall_sigma_rad: float, corner_sigma_m: float
+) -> Extraction:
+    """Add the noise floors to every wall's ``(d, α)`` and every corner's covariance."""
+    if not all(math.isfinite(v) and v >= 0 for v in (wall_sigma_m, wall_sigma_rad, corner_sigma_m)):
+        raise ValueError(f"noise floors must be finite and ≥ 0, got {wall_sigma_m!r}, "
+                         f"{wall_sigma_rad!r}, {corner_sigma_m!r}")
+    add_w = np.diag([wall_sigma_m**2, wall_sigma_rad**2])
+    add_c = corner_sigma_m**2 * np.eye(2)
+    walls = tuple(dataclasses.replace(w, cov=np.asarray(w.cov, dtype=np.float64) + add_w)
+                  for w in ext.walls)
+    corners = tuple(dataclasses.replace(c, cov=np.asarray(c.cov, dtype=np.float64) + add_c)
+                    for c in ext.corners)
+    return dataclasses.replace(ext, walls=walls, corners=corners)
+
+
+_V = [State.VX, State.VY]
+
+
+@dataclass(frozen=True, eq=False)
+class DeskewedWall:
+    """A :class:`~navfilter.core.measurement.WallLine` seen through a de-skew done with the
+    map-frame velocity ``v0_mps`` and sensitivity ``G`` (module docstring)."""
+
+    base: WallLine
+    G: NDArray[np.float64]
+    v0_mps: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        G = np.array(self.G, dtype=np.float64)
+        v0 = np.array(self.v0_mps, dtype=np.float64).reshape(-1)
+        if G.shape != (2, 2) or v0.shape != (2,) or not (np.all(np.isfinite(G))
+                                                        and np.all(np.isfinite(v0))):
+            raise ValueError(f"DeskewedWall needs a finite G (2, 2) and v0 (2,), got "
+                             f"{G.tolist()}, {v0.tolist()}")
+        G.setflags(write=False)
+        v0.setflags(write=False)
+        object.__setattr__(self, "G", G)
+        object.__setattr__(self, "v0_mps", v0)
+
+    @property
+    def dim(self) -> int:
+        return 2
+
+    @property
+    def angular(self) -> tuple[bool, ...]:
+        return (False, True)
+
+    def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        x = np.asarray(x, dtype=np.float64)
+        z = self.base.h(x)
+        dv = self.v0_mps - x[..., _V]
+        z = z + dv @ self.G.T
+        z[..., 1] = np.pi - np.mod(np.pi - z[..., 1], 2.0 * np.pi)
+        return np.asarray(z)
+
+    def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        H = self.base.jacobian(x)
+        H[:, _V] = -self.G
+        return H
+
+    def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:
+        return wrap_residual(z, z_hat, self.angular)
+
+    def log_likelihood(
+        self, z: ArrayLike, R: ArrayLike, particles: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        X = np.atleast_2d(np.asarray(particles, dtype=np.float64))
+        return gaussian_log_likelihood(self.residual(z, self.h(X)), R)

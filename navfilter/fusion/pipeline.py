@@ -1,0 +1,1025 @@
+"""The navigation pipeline: sensor events in time order → estimator → estimates and reports.
+
+Events
+------
+:class:`imu.decode.AttitudeSample`, :class:`imu.decode.ImuSample`, :class:`imu.decode.DepthSample`,
+:class:`sonar.ping.Ping` and ready-made :class:`navfilter.core.measurement.Measurement`\\ s, each
+with its integer ``t_ns``. ``step(event)`` takes one (live); ``run(events)`` a whole stream
+(replay, simulation, tuning) and flushes at the end.
+
+Time order
+----------
+Events wait in a small reorder buffer (``reorder_window_s``) and are processed in ``t_ns`` order,
+so the jitter between the autopilot's streams and the sonar costs nothing. An event older than the
+last processed one is *late*: a measurement (compass, depth, a Measurement) is applied at its own
+time by rewinding the history (:mod:`navfilter.fusion.history`); late inputs and pings are dropped;
+all are counted. Events more than ``max_time_jump_s`` ahead of the newest are dropped as a bad
+clock (counted), unless ``time_jump_accept`` of them come in a row (the clock really moved: the
+pipeline then restarts, counted as a reset).
+
+Per event (in order)
+--------------------
+1. Inputs. An IMU sample with the latest roll/pitch gives the motion input
+   (:func:`navfilter.core.motion.motion_input_from`, the heading rate from the gyro through
+   :func:`~navfilter.core.motion.euler_yaw_rate`); without an IMU stream the ATTITUDE rates give
+   the heading rate with zero acceleration. The input is held until the next one, at most
+   ``max_input_hold_s`` (then zero: a stale acceleration must not integrate through a gap).
+   Inputs that are not finite or absurd (``max_accel_mps2``, ``max_yaw_rate_rad_s``) are dropped
+   and counted.
+2. Measurements at the event's time: the compass (ATTITUDE yaw, every ``compass_period_s``), the
+   depth (every ``depth_period_s``), an external Measurement.
+3. The estimator predicts to the event's time with the mean input since the last history entry and
+   applies the measurements; a history entry is recorded (every event for the EKF; every
+   ``predict_period_s`` or at a measurement for the particle filter, whose predict is costly).
+4. Pings go to a :class:`~navfilter.fusion.deskew.SectorCutter`; each completed sector is
+   de-skewed with the estimator's own pose track relative to its reference time (the middle ping,
+   or the last one: ``deskew_reference``), the extractor runs ("robust":
+   :func:`sonar.lines.extract_features`; "paper": :func:`sonar.paper.paper_features` on the
+   de-skewed points), the features are stamped with the reference time and associated to the map
+   (:func:`navfilter.core.association.associate`, chi-square gates and joint compatibility)
+   *inside* the history's rewind, against the belief at that time; the particle filter gets the
+   de-skewed per-beam echoes (:class:`~navfilter.fusion.estimators.EchoPoints`) instead of, or
+   besides, the walls (``pf_sonar``).
+
+Initialisation and re-initialisation
+------------------------------------
+The pipeline starts at the first ATTITUDE sample. The EKF starts from a vague belief (pool centre,
+the compass heading) that dead-reckons the relative motion for de-skewing; once ``fix_min_grad``
+of pings are in, every sector tries a single-shot fix (:func:`sonar.posefix.pose_fix` on the last
+``fix_window_grad`` of de-skewed pings, the compass as the heading prior that resolves the
+rectangle's 180° twin) and the first fix initialises the belief
+(:func:`navfilter.core.initialisation.belief_from_fix`). The particle filter starts with a global
+initialisation over the pool (``pf_init = "global"``) or from the first fix (``"fix"``).
+
+The pipeline is *lost* when, for longer than ``lost_after_s``, sectors that had features produced
+no accepted update or a mean NIS per degree of freedom above ``lost_nis_per_dof`` (EKF), or the
+echoes' per-point likelihood stayed below ``pf_lost_quality`` (particle filter), or the speed
+estimate exceeded ``max_speed_mps``. Lost, it re-initialises from a fix on the pings since it was
+last doing well (EKF) or globally (particle filter); each is counted in ``counters.resets``.
+
+Outputs
+-------
+Per processed event (at most every ``output_period_s``, and only at history entries):
+:class:`StepOutput` with the belief at the event's time, the update reports and whether the
+pipeline has a fix. :attr:`NavigationPipeline.counters` counts everything dropped, rejected,
+re-done or reset. Nothing here raises on bad data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import itertools
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from imu.buffer import AttitudeHistory
+from imu.decode import AttitudeSample, DepthSample, ImuSample
+from navfilter.core.association import AssociationConfig, associate, resolve_symmetric
+from navfilter.core.gating import chi2_gate
+from navfilter.core.initialisation import InitConfig, InitialisationError, belief_from_fix
+from navfilter.core.measurement import Measurement, UpdateReport, WallLine
+from navfilter.core.motion import MotionInput, euler_yaw_rate, motion_input_from
+from navfilter.core.state import DIM, Belief, State
+from navfilter.fusion.deskew import (
+    PoseTrack,
+    SectorCutter,
+    deskew_velocity,
+    wall_inliers,
+    wall_velocity_sensitivity,
+)
+from navfilter.fusion.estimators import Adapter, EchoPoints, PfAdapter, adapter_for
+from navfilter.fusion.features import (
+    DeskewedWall,
+    compass_measurement,
+    depth_measurement,
+    inflate_extraction,
+    stamp_extraction,
+)
+from navfilter.fusion.history import History, HistoryEntry, InputAccumulator
+from sonar.errors import SonarError
+from sonar.features import Extraction, PoseFix, WallFeature
+from sonar.geometry import GRAD_PER_TURN, SonarMount, wrap_angle
+from sonar.lines import LineConfig, detect_scan, extract_features, fit_line_tls
+from sonar.paper import PaperConfig, paper_features, paper_points
+from sonar.ping import Ping
+from sonar.poolmap import PoolMap
+from sonar.posefix import PoseFixConfig, pose_fix
+from sonar.scan import Scan
+
+__all__ = [
+    "NavigationPipeline",
+    "PipelineConfig",
+    "PipelineCounters",
+    "RunResult",
+    "StepOutput",
+]
+
+NS = 1_000_000_000
+Event = AttitudeSample | ImuSample | DepthSample | Ping | Measurement
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of :class:`NavigationPipeline` (module docstring; units in the names).
+
+    The defaults suit an EKF; :meth:`for_particle_filter` gives the particle filter's.
+    """
+
+    pool: PoolMap
+    mount: SonarMount = field(default_factory=SonarMount)
+    map_heading_rad: float = 0.0
+    extractor: Literal["robust", "paper"] = "robust"
+    lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=10))
+    paper: PaperConfig = field(default_factory=PaperConfig)
+    posefix: PoseFixConfig = field(default_factory=PoseFixConfig)
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    init: InitConfig = field(default_factory=lambda: InitConfig(velocity_sigma_mps=0.3))
+    speed_of_sound_m_s: float = 1500.0
+    # Sonar sectors and de-skew.
+    sector_grad: int = 100
+    deskew_reference: Literal["mid", "end"] = "mid"
+    fix_window_grad: int = 400
+    fix_min_grad: int = 200
+    fix_sigma_m: float = 0.05
+    fix_speed_mps: float = 0.3
+    fix_sigma_rad: float = math.radians(2.0)
+    max_incidence_rad: float = math.radians(60.0)
+    min_refit_points: int = 8
+    wall_sigma_m: float = 0.015
+    wall_sigma_rad: float = math.radians(0.8)
+    corner_sigma_m: float = 0.03
+    # Autopilot measurements.
+    compass_period_s: float = 0.2
+    compass_sigma_rad: float = math.radians(0.5)
+    heading_offset_sigma_rad: float = math.radians(5.0)
+    depth_period_s: float = 0.2
+    depth_sigma_m: float = 0.02
+    gate_probability: float = 0.997
+    # Time handling.
+    reorder_window_s: float = 0.05
+    history_s: float = 6.0
+    track_s: float = 15.0
+    max_input_hold_s: float = 0.5
+    predict_period_s: float = 0.0
+    snapshot_period_s: float = 0.0
+    output_period_s: float = 0.0
+    max_time_jump_s: float = 60.0
+    time_jump_accept: int = 50
+    # Plausibility and health.
+    max_accel_mps2: float = 20.0
+    max_yaw_rate_rad_s: float = 5.0
+    max_speed_mps: float = 3.0
+    lost_after_s: float = 6.0
+    lost_nis_per_dof: float = 6.0
+    # Particle filter.
+    pf_sonar: Literal["echoes", "walls", "both"] = "echoes"
+    pf_init: Literal["global", "fix"] = "global"
+    pf_fixed_sigma_m: float = 0.3
+    pf_lost_quality: float = 0.3
+
+    def __post_init__(self) -> None:
+        positive = ("compass_period_s", "compass_sigma_rad", "depth_sigma_m", "history_s",
+                    "track_s", "max_input_hold_s", "max_time_jump_s", "max_accel_mps2",
+                    "max_yaw_rate_rad_s", "max_speed_mps", "lost_after_s", "lost_nis_per_dof",
+                    "pf_fixed_sigma_m", "speed_of_sound_m_s", "heading_offset_sigma_rad")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"PipelineConfig.{name} must be positive and finite, got {v!r}")
+        non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
+                        "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
+                        "corner_sigma_m", "pf_lost_quality", "fix_sigma_m", "fix_sigma_rad",
+                        "fix_speed_mps")
+        for name in non_negative:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"PipelineConfig.{name} must be ≥ 0 and finite, got {v!r}")
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ValueError(f"PipelineConfig.gate_probability must be in (0, 1), got "
+                             f"{self.gate_probability!r}")
+        if not 1 <= self.fix_min_grad <= self.fix_window_grad:
+            raise ValueError(f"need 1 ≤ fix_min_grad ≤ fix_window_grad, got {self.fix_min_grad}, "
+                             f"{self.fix_window_grad}")
+        if self.extractor not in ("robust", "paper"):
+            raise ValueError(f"PipelineConfig.extractor must be 'robust' or 'paper', got "
+                             f"{self.extractor!r}")
+        if self.deskew_reference not in ("mid", "end"):
+            raise ValueError(f"PipelineConfig.deskew_reference must be 'mid' or 'end', got "
+                             f"{self.deskew_reference!r}")
+        if self.history_s < self.reorder_window_s:
+            raise ValueError("PipelineConfig.history_s must cover reorder_window_s")
+        if self.time_jump_accept < 1:
+            raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
+
+    @staticmethod
+    def for_particle_filter(pool: PoolMap, **kw: Any) -> PipelineConfig:
+        """Particle-filter defaults: batched predictions (0.1 s), snapshots every 0.5 s, de-skew to
+        the sector's last ping (the echoes then need no rewind), outputs every 0.1 s."""
+        base: dict[str, Any] = dict(predict_period_s=0.1, snapshot_period_s=0.5,
+                                    deskew_reference="end", output_period_s=0.1)
+        base.update(kw)
+        return PipelineConfig(pool, **base)
+
+
+@dataclass
+class PipelineCounters:
+    """What the pipeline dropped, rejected, re-did or reset (module docstring)."""
+
+    events: int = 0
+    unknown: int = 0
+    nonfinite: int = 0
+    before_start: int = 0
+    late: int = 0
+    late_applied: int = 0
+    time_jumps: int = 0
+    replays: int = 0
+    absurd_input: int = 0
+    input_gaps: int = 0
+    pings_dropped: int = 0
+    sectors: int = 0
+    sectors_no_features: int = 0
+    sonar_errors: int = 0
+    walls_dropped: int = 0
+    features_rejected: int = 0
+    updates_accepted: int = 0
+    updates_rejected: int = 0
+    fix_attempts: int = 0
+    fix_failures: int = 0
+    initialisations: int = 0
+    resets: int = 0
+    lost: int = 0
+    absurd_velocity: int = 0
+    invalid_belief: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(vars(self))
+
+
+@dataclass(frozen=True, eq=False)
+class StepOutput:
+    """The estimate at ``t_ns`` and the update reports since the previous output.
+
+    ``fixed``: the pipeline has a position fix (EKF: initialised from a fix; particle filter: the
+    cloud's position σ below ``pf_fixed_sigma_m``).
+    """
+
+    t_ns: int
+    belief: Belief
+    reports: tuple[UpdateReport, ...]
+    fixed: bool
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """A whole run: the outputs stacked, all reports, the counters."""
+
+    t_ns: NDArray[np.int64]
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    fixed: NDArray[np.bool_]
+    reports: tuple[UpdateReport, ...]
+    counters: dict[str, int]
+    first_fix_t_ns: int | None
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+
+_V = [State.VX, State.VY]
+
+
+@dataclass(frozen=True, eq=False)
+class _Sensitivity:
+    """The de-skew velocity ``v0`` (map frame) and each wall's ``G = ∂(d, α)/∂v`` (or None)."""
+
+    v0_mps: NDArray[np.float64]
+    G: tuple[NDArray[np.float64] | None, ...]
+
+
+def _finite(*v: float) -> bool:
+    return all(math.isfinite(x) for x in v)
+
+
+class _TrackRebuilder:
+    """Rewrites the pose track from the entries a history replay re-records (time order)."""
+
+    def __init__(self, track: PoseTrack) -> None:
+        self.track = track
+        self.first = True
+
+    def __call__(self, e: HistoryEntry) -> None:
+        if self.first:
+            self.track.truncate_after(e.t_ns - 1)
+            self.first = False
+        self.track.append(e.t_ns, e.pose)
+
+
+class NavigationPipeline:
+    """Time-ordered fusion of autopilot samples and sonar pings (module docstring).
+
+    Parameters
+    ----------
+    config
+        Settings.
+    estimator
+        An :class:`~navfilter.core.ekf.EkfEstimator` or
+        :class:`~navfilter.core.pf.ParticleEstimator` (its initial belief is replaced when the
+        pipeline starts).
+    """
+
+    def __init__(self, config: PipelineConfig, estimator: Any) -> None:
+        self.config = config
+        self.adapter: Adapter = adapter_for(estimator)
+        self.estimator = estimator
+        self.is_pf = isinstance(self.adapter, PfAdapter)
+        self.counters = PipelineCounters()
+        c = config
+        self._gate1 = chi2_gate(1, c.gate_probability)
+        self._history = History(round(c.history_s * NS), round(c.snapshot_period_s * NS))
+        self._track = PoseTrack()
+        self._cutter = SectorCutter(c.sector_grad)
+        self._attitudes = AttitudeHistory(max(round(c.track_s * NS), 1))
+        self._queue: list[tuple[int, int, Any]] = []
+        self._seq = itertools.count()
+        self._front_ns: int | None = None
+        self._newest_ns: int | None = None
+        self._jump_run = 0
+        self._reset_state()
+        self.first_fix_t_ns: int | None = None
+
+    def _reset_state(self) -> None:
+        c = self.config
+        self._started = False
+        self._fixed = False
+        self._acc_hold_ns = round(c.max_input_hold_s * NS)
+        self._acc = InputAccumulator(0, self._acc_hold_ns)
+        self._att: AttitudeSample | None = None
+        self._last_imu_ns: int | None = None
+        self._last_compass_ns: int | None = None
+        self._last_depth_ns: int | None = None
+        self._last_depth_m: float | None = None
+        self._last_output_ns: int | None = None
+        self._pending: list[UpdateReport] = []
+        self._last_assoc_rejected = 0
+        self._pings: list[Ping] = []
+        self._good_ns: int | None = None
+        self._bad_since_ns: int | None = None
+        self._lost = False
+        self._history.clear()
+        self._track.clear()
+        self._cutter.reset()
+
+    # Public API ----------------------------------------------------------------------------
+
+    @property
+    def fixed(self) -> bool:
+        return self._fixed
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    def belief(self) -> Belief | None:
+        """The current belief (None before the pipeline has started)."""
+        return self.adapter.belief() if self._started else None
+
+    def step(self, event: Any) -> list[StepOutput]:
+        """Take one event; returns the outputs of the events it released (time order)."""
+        self.counters.events += 1
+        t = getattr(event, "t_ns", None)
+        if isinstance(t, bool) or not isinstance(t, int | np.integer):
+            self.counters.unknown += 1
+            return []
+        t = int(t)
+        if not isinstance(event, AttitudeSample | ImuSample | DepthSample | Ping | Measurement):
+            self.counters.unknown += 1
+            return []
+        c = self.config
+        if self._newest_ns is not None and t - self._newest_ns > c.max_time_jump_s * NS:
+            self._jump_run += 1
+            if self._jump_run < c.time_jump_accept:
+                self.counters.time_jumps += 1
+                return []
+            # The clock really moved on: start again from this time.
+            flushed = self.flush()
+            self.counters.resets += int(self._started)
+            self._reset_state()
+            self._front_ns = None
+            self._newest_ns = None
+            self._jump_run = 0
+            return flushed + self.step(event)
+        self._jump_run = 0
+        if self._front_ns is not None and t < self._front_ns:
+            return self._late(event)
+        heapq.heappush(self._queue, (t, next(self._seq), event))
+        self._newest_ns = t if self._newest_ns is None else max(self._newest_ns, t)
+        release = self._newest_ns - round(c.reorder_window_s * NS)
+        out: list[StepOutput] = []
+        while self._queue and self._queue[0][0] <= release:
+            _, _, ev = heapq.heappop(self._queue)
+            self._front_ns = int(ev.t_ns)
+            out += self._process(ev)
+        return out
+
+    def flush(self) -> list[StepOutput]:
+        """Process everything still waiting in the reorder buffer."""
+        out: list[StepOutput] = []
+        while self._queue:
+            _, _, ev = heapq.heappop(self._queue)
+            self._front_ns = int(ev.t_ns)
+            out += self._process(ev)
+        return out
+
+    def run(self, events: Iterable[Any]) -> RunResult:
+        """Process a whole stream and flush; the outputs stacked into arrays."""
+        outs: list[StepOutput] = []
+        for ev in events:
+            outs += self.step(ev)
+        outs += self.flush()
+        reports = tuple(r for o in outs for r in o.reports)
+        n = len(outs)
+        return RunResult(
+            t_ns=np.array([o.t_ns for o in outs], dtype=np.int64),
+            x=np.array([o.belief.x for o in outs]).reshape(n, DIM),
+            P=np.array([o.belief.P for o in outs]).reshape(n, DIM, DIM),
+            fixed=np.array([o.fixed for o in outs], dtype=bool),
+            reports=reports,
+            counters=self.counters.as_dict(),
+            first_fix_t_ns=self.first_fix_t_ns,
+        )
+
+    # Late events -----------------------------------------------------------------------------
+
+    def _late(self, ev: Any) -> list[StepOutput]:
+        m = self._measurement_of(ev, late=True)
+        if m is None or not self._started:
+            self.counters.late += 1
+            return []
+        res = self._history.insert(self.adapter, m.t_ns, lambda _ad: [m],
+                                   _TrackRebuilder(self._track))
+        if res.late:
+            self.counters.late += 1
+            return []
+        self.counters.late_applied += 1
+        self.counters.replays += res.replayed
+        self._count_reports(res.reports)
+        self._pending += res.reports
+        return []
+
+    def _measurement_of(self, ev: Any, late: bool = False) -> Measurement | None:
+        """The measurement an event carries (or None), respecting the decimation when on time."""
+        c = self.config
+        if isinstance(ev, Measurement):
+            return ev
+        if isinstance(ev, AttitudeSample):
+            if not _finite(ev.yaw_rad):
+                return None
+            if not late:
+                if self._last_compass_ns is not None and (
+                    ev.t_ns - self._last_compass_ns < c.compass_period_s * NS
+                ):
+                    return None
+                self._last_compass_ns = ev.t_ns
+            return compass_measurement(ev, c.map_heading_rad, c.compass_sigma_rad, self._gate1)
+        if isinstance(ev, DepthSample):
+            if not _finite(ev.depth_m):
+                return None
+            if not late:
+                self._last_depth_m = ev.depth_m
+                if self._last_depth_ns is not None and (
+                    ev.t_ns - self._last_depth_ns < c.depth_period_s * NS
+                ):
+                    return None
+                self._last_depth_ns = ev.t_ns
+            return depth_measurement(ev, c.depth_sigma_m, self._gate1)
+        return None
+
+    # In-order processing ---------------------------------------------------------------------
+
+    def _valid(self, ev: Any) -> bool:
+        if isinstance(ev, AttitudeSample):
+            return _finite(ev.roll_rad, ev.pitch_rad, ev.yaw_rad)
+        if isinstance(ev, ImuSample):
+            a, g = np.asarray(ev.accel_mps2), np.asarray(ev.gyro_rad_s)
+            return a.shape == (3,) and g.shape == (3,) and bool(
+                np.all(np.isfinite(a)) and np.all(np.isfinite(g)))
+        if isinstance(ev, DepthSample):
+            return _finite(ev.depth_m)
+        if isinstance(ev, Measurement):
+            return bool(np.all(np.isfinite(ev.z)) and np.all(np.isfinite(ev.R)))
+        return True
+
+    def _process(self, ev: Any) -> list[StepOutput]:
+        c = self.config
+        t = int(ev.t_ns)
+        if not self._valid(ev):
+            self.counters.nonfinite += 1
+            return []
+        if isinstance(ev, AttitudeSample):
+            self._attitudes.add(ev)
+        if not self._started:
+            if isinstance(ev, AttitudeSample):
+                self._start(ev)
+            else:
+                self.counters.before_start += 1
+                return []
+        obs: list[Any] = []
+        sectors: list[Scan] = []
+        new_u: MotionInput | None = None
+        if isinstance(ev, AttitudeSample):
+            self._att = ev
+            if self._last_imu_ns is None or t - self._last_imu_ns > self._acc_hold_ns:
+                # No IMU stream: the ATTITUDE rates give the heading rate, no acceleration.
+                rate = (euler_yaw_rate(ev.roll_rad, ev.pitch_rad, ev.pitchspeed_rad_s,
+                                       ev.yawspeed_rad_s) if ev.has_rates else 0.0)
+                new_u = self._plausible(MotionInput(np.zeros(2), rate))
+            m = self._measurement_of(ev)
+            if m is not None:
+                obs.append(m)
+                self._pf_heading_prior(ev)
+        elif isinstance(ev, ImuSample):
+            if self._last_imu_ns is not None and t - self._last_imu_ns > self._acc_hold_ns:
+                self.counters.input_gaps += 1
+            self._last_imu_ns = t
+            att = self._att
+            assert att is not None  # started implies an attitude
+            g = np.asarray(ev.gyro_rad_s, dtype=np.float64)
+            rate = euler_yaw_rate(att.roll_rad, att.pitch_rad, float(g[1]), float(g[2]))
+            new_u = self._plausible(motion_input_from(ev.accel_mps2, att.roll_rad, att.pitch_rad,
+                                                      rate))
+        elif isinstance(ev, DepthSample):
+            m = self._measurement_of(ev)
+            if m is not None:
+                obs.append(m)
+        elif isinstance(ev, Ping):
+            sectors = self._feed_ping(ev)
+        elif isinstance(ev, Measurement):
+            obs.append(ev)
+        reports = self._advance(t, obs, force=bool(sectors))
+        if new_u is not None:
+            self._acc.hold(new_u, t)
+        for scan in sectors:
+            reports += self._sector(scan)
+        self._pending += reports
+        self._track.drop_before(t - round(c.track_s * NS))
+        return self._output(t)
+
+    def _plausible(self, u: MotionInput) -> MotionInput | None:
+        c = self.config
+        if not u.finite or float(np.hypot(*u.accel_body_mps2)) > c.max_accel_mps2 or (
+            abs(u.yaw_rate_rad_s) > c.max_yaw_rate_rad_s
+        ):
+            self.counters.absurd_input += 1
+            return None
+        return u
+
+    def _advance(self, t: int, obs: list[Any], force: bool = False) -> list[UpdateReport]:
+        """Predict to ``t`` and apply ``obs`` there, recording a history entry when due."""
+        c = self.config
+        end = self._history.end_ns
+        assert end is not None
+        if t < end:  # cannot happen in order; be safe
+            return []
+        due = bool(obs) or force or c.predict_period_s == 0 or (
+            t - end >= c.predict_period_s * NS)
+        if not due:
+            self._acc.advance(t)
+            return []
+        if t == end:
+            if not obs:
+                return []
+            res = self._history.insert(self.adapter, t, lambda _ad: obs,
+                                       _TrackRebuilder(self._track))
+            reports = list(res.reports)
+        else:
+            reports = self._history.step(self.adapter, self._acc.take(t), t, obs)
+            self._track.append(t, self.adapter.pose())
+        self._count_reports(reports)
+        return reports
+
+    def _count_reports(self, reports: Sequence[UpdateReport]) -> None:
+        for r in reports:
+            if r.accepted:
+                self.counters.updates_accepted += 1
+            else:
+                self.counters.updates_rejected += 1
+
+    # Start, fix, reset -------------------------------------------------------------------------
+
+    def _vague_belief(self, att: AttitudeSample) -> Belief:
+        """Pool centre, the compass heading, everything else from the init priors."""
+        c = self.config
+        lo, hi = c.pool.polygon_m.min(axis=0), c.pool.polygon_m.max(axis=0)
+        x = np.zeros(DIM)
+        P = np.zeros((DIM, DIM))
+        x[[State.X, State.Y]] = 0.5 * (lo + hi)
+        P[State.X, State.X], P[State.Y, State.Y] = ((hi - lo) / 2.0) ** 2
+        sb, sc = c.heading_offset_sigma_rad, c.compass_sigma_rad
+        x[State.YAW] = float(wrap_angle(att.yaw_rad - c.map_heading_rad))
+        P[State.YAW, State.YAW] = sb**2 + sc**2
+        P[State.HDG_OFF, State.HDG_OFF] = sb**2
+        P[State.YAW, State.HDG_OFF] = P[State.HDG_OFF, State.YAW] = -(sb**2)
+        for i in (State.VX, State.VY):
+            P[i, i] = c.init.velocity_sigma_mps**2
+        for i in (State.BAX, State.BAY):
+            P[i, i] = c.init.accel_bias_sigma_mps2**2
+        if self._last_depth_m is not None:
+            x[State.Z] = self._last_depth_m
+            P[State.Z, State.Z] = c.depth_sigma_m**2
+        else:
+            P[State.Z, State.Z] = c.init.depth_sigma_m**2
+        return Belief(att.t_ns, x, P)
+
+    def _start(self, att: AttitudeSample) -> None:
+        c = self.config
+        vague = self._vague_belief(att)
+        if self.is_pf and c.pf_init == "global":
+            self.estimator.global_init(
+                c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
+                heading_offset_sigma_rad=c.heading_offset_sigma_rad, others=vague, t_ns=att.t_ns)
+        else:
+            self.adapter.set_belief(vague)
+        self._started = True
+        self._acc = InputAccumulator(att.t_ns, self._acc_hold_ns)
+        self._history.begin(self.adapter)
+        self._track.append(att.t_ns, self.adapter.pose())
+        self._good_ns = att.t_ns
+
+    def _pf_heading_prior(self, att: AttitudeSample) -> None:
+        """Keep the particle filter's injection heading prior on the compass."""
+        if not self.is_pf:
+            return
+        est = self.estimator
+        x, w = est.particles, est.weights
+        b = math.atan2(float(w @ np.sin(x[:, State.HDG_OFF])),
+                       float(w @ np.cos(x[:, State.HDG_OFF])))
+        c = self.config
+        est.set_heading_prior(float(wrap_angle(att.yaw_rad - c.map_heading_rad - b)),
+                              math.hypot(c.compass_sigma_rad, c.heading_offset_sigma_rad))
+
+    def _feed_ping(self, p: Ping) -> list[Scan]:
+        try:
+            sectors = self._cutter.feed(p)
+        except SonarError:
+            self.counters.pings_dropped += 1
+            return []
+        if self._pings and (p.sample_period_ticks != self._pings[-1].sample_period_ticks
+                            or p.n_samples != self._pings[-1].n_samples):
+            self._pings = []  # a fix window never mixes settings
+        if p.n_samples:
+            self._pings.append(p)
+        # Keep the last fix_window_grad of head travel.
+        travel = 0
+        i = len(self._pings) - 1
+        while i > 0:
+            d = (self._pings[i].angle_grad - self._pings[i - 1].angle_grad) % GRAD_PER_TURN
+            travel += min(d, GRAD_PER_TURN - d)
+            if travel > self.config.fix_window_grad:
+                break
+            i -= 1
+        if i > 0:
+            del self._pings[:i]
+        return sectors
+
+    def _window_grad(self, pings: Sequence[Ping]) -> int:
+        travel = 0
+        for a, b in itertools.pairwise(pings):
+            d = (b.angle_grad - a.angle_grad) % GRAD_PER_TURN
+            travel += min(d, GRAD_PER_TURN - d)
+        return travel
+
+    def _try_fix(self, since_ns: int | None) -> bool:
+        """Single-shot fix on the recent pings (those after ``since_ns``); initialise or reset
+        from it. Returns whether it succeeded."""
+        c = self.config
+        pings = [p for p in self._pings if since_ns is None or p.t_ns > since_ns]
+        if len(pings) < 3 or self._window_grad(pings) < c.fix_min_grad:
+            return False
+        self.counters.fix_attempts += 1
+        try:
+            scan = Scan.from_pings(pings, "partial")
+            # The middle ping: a blur by an unknown motion is then symmetric about the fix.
+            t_ref = int(scan.t_ns[scan.n_pings // 2])
+            start = self._history.start_ns
+            if start is None or t_ref < start:
+                t_ref = int(scan.t_ns[-1])
+            deskew = self._track.deskew(scan.t_ns, t_ref)
+            if not self._fixed:
+                # Before the first fix the accelerometer biases (and so the velocity) are
+                # unknown: de-skew the rotation only (the gyro is good), not the translation.
+                deskew[:, :2] = 0.0
+            compass = self._attitudes.yaw_at(t_ref)
+            b_hat, b_sigma = 0.0, c.heading_offset_sigma_rad
+            if self._fixed and not self._lost:
+                bel = self.adapter.belief()
+                b_hat, b_sigma = float(bel.x[State.HDG_OFF]), bel.std(State.HDG_OFF)
+            yaw_prior = float(wrap_angle(compass - c.map_heading_rad - b_hat))
+            yaw_sigma = math.hypot(c.compass_sigma_rad, b_sigma)
+            fix = self._fix_of(scan, deskew, yaw_prior, yaw_sigma)
+        except (SonarError, ValueError):
+            self.counters.sonar_errors += 1
+            self.counters.fix_failures += 1
+            return False
+        if fix is None or fix.best is None:
+            self.counters.fix_failures += 1
+            return False
+        # The compass decides among the fix's poses (the rectangle's twin, a 90° look-alike) and
+        # must agree with the one chosen: a fix the heading prior rules out is no fix.
+        hyp = resolve_symmetric(fix, yaw_prior, yaw_sigma, c.gate_probability)
+        if not hyp.consistent:
+            self.counters.fix_failures += 1
+            return False
+        # The fix's covariance only reflects the line fits. Before the first fix the window was
+        # de-skewed by rotation only: a speed up to fix_speed_mps (uniform, σ = v/√3) moves the
+        # pings by up to v·T/2 from the middle one over a window of T seconds.
+        var_xy = c.fix_sigma_m**2
+        if not self._fixed:
+            span_s = (int(scan.t_ns[-1]) - int(scan.t_ns[0])) * 1e-9
+            var_xy += (c.fix_speed_mps / math.sqrt(3.0) * span_s / 2.0) ** 2
+        cov = np.array(hyp.cov, dtype=np.float64) + np.diag(
+            [var_xy, var_xy, c.fix_sigma_rad**2])
+        hyp = dataclasses.replace(hyp, cov=cov)
+        try:
+            belief = belief_from_fix(hyp, t_ref, compass_yaw_rad=compass,
+                                     map_heading_rad=c.map_heading_rad,
+                                     depth_m=self._last_depth_m, config=c.init)
+        except InitialisationError:
+            self.counters.fix_failures += 1
+            return False
+        if self._fixed:
+            self.counters.resets += 1
+        else:
+            self.counters.initialisations += 1
+            self.first_fix_t_ns = t_ref
+        ad = self.adapter
+        n = self._history.replace_at(ad, t_ref, lambda: ad.set_belief(belief),
+                                     _TrackRebuilder(self._track))
+        if n < 0:  # outside the history: set it now
+            ad.set_belief(belief)
+            self._history.begin(ad)
+            self._track.clear()
+            self._track.append(ad.t_ns, ad.pose())
+        self._fixed = True
+        self._lost = False
+        self._good_ns = t_ref
+        self._bad_since_ns = None
+        return True
+
+    def _fix_of(self, scan: Scan, deskew: NDArray[np.float64], yaw_prior: float,
+                yaw_sigma: float) -> PoseFix | None:
+        c = self.config
+        if c.extractor == "paper":
+            body, idx = paper_points(scan, c.mount, c.paper)
+            body = _deskew_points(body, idx, deskew)
+            res = paper_features(scan, body, idx, c.pool, yaw_prior, c.paper)
+            return res.extraction.fix
+        ext = extract_features(scan, c.mount, c.lines, deskew=deskew,
+                               speed_of_sound_m_s=c.speed_of_sound_m_s)
+        return pose_fix(ext, c.pool, yaw_prior_rad=yaw_prior, yaw_prior_sigma_rad=yaw_sigma,
+                        config=c.posefix)
+
+    # Sectors ---------------------------------------------------------------------------------
+
+    def _sector(self, scan: Scan) -> list[UpdateReport]:
+        c = self.config
+        self.counters.sectors += 1
+        start = self._history.start_ns
+        assert start is not None
+        t_ref = int(scan.t_ns[scan.n_pings // 2] if c.deskew_reference == "mid" else scan.t_ns[-1])
+        if t_ref < start:
+            t_ref = int(scan.t_ns[-1])
+        need_fix = (not self.is_pf or c.pf_init == "fix") and (not self._fixed or self._lost)
+        if need_fix:
+            self._try_fix(None if not self._fixed else self._good_ns)
+            return []
+        try:
+            deskew = self._track.deskew(scan.t_ns, t_ref)
+            ext, echoes, sens = self._extract(scan, deskew, t_ref)
+        except (SonarError, ValueError):
+            self.counters.sonar_errors += 1
+            return []
+        use_features = not self.is_pf or c.pf_sonar in ("walls", "both")
+        use_echoes = self.is_pf and c.pf_sonar in ("echoes", "both")
+        n_features = len(ext.walls) + len(ext.corners) if use_features else 0
+        if (use_features and n_features == 0) or (use_echoes and len(echoes) == 0):
+            self.counters.sectors_no_features += 1
+        assoc_rejected = 0
+
+        def make(ad: Adapter) -> list[Any]:
+            nonlocal assoc_rejected
+            out: list[Any] = []
+            if use_features and n_features:
+                out += self._associate(ad.belief(), ext, sens, t_ref)
+                assoc_rejected = self._last_assoc_rejected
+            if use_echoes and len(echoes):
+                out.append(EchoPoints(t_ref, echoes))
+            return out
+
+        res = self._history.insert(self.adapter, t_ref, make, _TrackRebuilder(self._track))
+        if res.late:
+            self.counters.late += 1
+            return []
+        self.counters.replays += res.replayed
+        self.counters.features_rejected += assoc_rejected
+        self._count_reports(res.reports)
+        self._health(t_ref, n_features, assoc_rejected, res.reports)
+        return list(res.reports)
+
+    def _extract(self, scan: Scan, deskew: NDArray[np.float64], t_ref: int) -> tuple[
+        Extraction, NDArray[np.float64], _Sensitivity
+    ]:
+        """Features (stamped, noise floors added), the de-skewed per-beam echo points and the
+        walls' sensitivity to the de-skew velocity."""
+        c = self.config
+        det = detect_scan(scan, c.lines, c.speed_of_sound_m_s)
+        r = det.range_m
+        with np.errstate(invalid="ignore"):
+            idx = np.flatnonzero(np.isfinite(r) & (r > 0))
+        echoes = scan.points_body_m(idx, r[idx], c.mount, deskew)
+        yaw_ref = float(self._track.at(t_ref)[0, 2])
+        dt_pings = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
+        none = _Sensitivity(np.zeros(2), ())
+        if self.is_pf and c.pf_sonar == "echoes":
+            return Extraction(points_m=echoes), echoes, none
+        if c.extractor == "paper":
+            body, pidx = paper_points(scan, c.mount, c.paper)
+            body = _deskew_points(body, pidx, deskew)
+            ext = paper_features(scan, body, pidx, c.pool, yaw_ref, c.paper).extraction
+            sens = none
+        else:
+            ext = extract_features(scan, c.mount, c.lines, detections=det, deskew=deskew)
+            walls, gs = self._refit_walls(ext, echoes, dt_pings[idx], yaw_ref)
+            # Corners derived from walls add nothing to them (sonar/posefix.py) and would index
+            # walls that the refit may have dropped.
+            ext = dataclasses.replace(ext, walls=walls, corners=())
+            sens = _Sensitivity(deskew_velocity(deskew, dt_pings, yaw_ref), gs)
+        ext = inflate_extraction(stamp_extraction(ext, t_ref), c.wall_sigma_m, c.wall_sigma_rad,
+                                 c.corner_sigma_m)
+        return ext, echoes, sens
+
+    def _refit_walls(
+        self, ext: Extraction, echoes: NDArray[np.float64], dt_s: NDArray[np.float64],
+        yaw_ref: float,
+    ) -> tuple[tuple[WallFeature, ...], tuple[NDArray[np.float64] | None, ...]]:
+        """Refit every wall on its inliers seen at incidence below ``max_incidence_rad`` and
+        compute its velocity sensitivity; walls left with fewer than ``min_refit_points`` are
+        dropped.
+
+        Why: at grazing incidence the 2° beam's near edge reaches the wall ``r tan(i) · Δφ/2``
+        before its axis (tens of cm at 70°, 3 m), so those echoes are short and tilt the line.
+        """
+        c = self.config
+        cos_max = math.cos(c.max_incidence_rad)
+        head = c.mount.xy_m
+        walls: list[WallFeature] = []
+        gs: list[NDArray[np.float64] | None] = []
+        for w in ext.walls:
+            band = max(3.0 * math.sqrt(max(float(w.cov[0, 0]), 0.0) * w.n_points),
+                       c.lines.refine_min_inlier_m)
+            k = wall_inliers(echoes, w.distance_m, w.normal_rad, w.endpoints_m, band)
+            ray = echoes[k] - head
+            n = np.array([math.cos(w.normal_rad), math.sin(w.normal_rad)])
+            cos_inc = np.abs(ray @ n) / np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-9)
+            k = k[cos_inc >= cos_max]
+            if len(k) < c.min_refit_points:
+                self.counters.walls_dropped += 1
+                continue
+            pts = echoes[k]
+            if len(k) < len(ext.points_m) and len(k) != w.n_points:
+                d, a, cov, _ = fit_line_tls(pts, c.lines.min_sigma_m)
+                u = np.array([-math.sin(a), math.cos(a)])
+                s_along = pts @ u
+                ends = np.stack([pts[int(np.argmin(s_along))], pts[int(np.argmax(s_along))]])
+                w = dataclasses.replace(w, distance_m=d, normal_rad=a, cov=cov, endpoints_m=ends,
+                                        n_points=len(k))
+            walls.append(w)
+            gs.append(wall_velocity_sensitivity(pts, dt_s[k], yaw_ref))
+        return tuple(walls), tuple(gs)
+
+    def _associate(self, belief: Belief, ext: Extraction, sens: _Sensitivity,
+                   t_ref: int) -> list[Measurement]:
+        """Associate against ``belief`` with each wall's noise widened by the velocity's share
+        ``G P_vv Gᵀ``; matched walls become :class:`DeskewedWall` measurements (module
+        docstring of :mod:`navfilter.fusion.features`) with their own noise."""
+        c = self.config
+        walls = ext.walls
+        gated = ext
+        if sens.G:
+            Pvv = belief.P[np.ix_(_V, _V)]
+            gated = dataclasses.replace(ext, walls=tuple(
+                dataclasses.replace(w, cov=np.asarray(w.cov) + g @ Pvv @ g.T) if g is not None
+                else w for w, g in zip(walls, sens.G, strict=True)))
+        a = associate(belief, c.pool, gated, t_ns=t_ref, config=c.association)
+        self._last_assoc_rejected = a.rejected
+        out: list[Measurement] = []
+        k = 0
+        for i, lid in enumerate(a.wall_matches):
+            if lid is None:
+                continue
+            m = a.measurements[k]
+            k += 1
+            g = sens.G[i] if i < len(sens.G) else None
+            if g is None or not isinstance(m.model, WallLine):
+                out.append(m)
+                continue
+            out.append(Measurement(m.t_ns, m.z, np.asarray(walls[i].cov), DeskewedWall(
+                m.model, g, sens.v0_mps), m.landmark_id, m.gate_chi2))
+        out += list(a.measurements[k:])
+        return out
+
+    # Health ----------------------------------------------------------------------------------
+
+    def _health(self, t_ref: int, n_features: int, assoc_rejected: int,
+                reports: Sequence[UpdateReport]) -> None:
+        """Track whether the sonar still agrees with the estimate (module docstring)."""
+        c = self.config
+        good: bool | None = None
+        if self.is_pf and c.pf_sonar in ("echoes", "both"):
+            q = float(getattr(self.estimator, "echo_quality", math.nan))
+            if math.isfinite(q):
+                good = q >= c.pf_lost_quality
+        else:
+            sonar = [r for r in reports if r.landmark_id.startswith(("wall", "corner", "obst"))]
+            if n_features:
+                acc = [r for r in sonar if r.accepted]
+                nis = [r.nis / max(len(r.innovation), 1) for r in sonar if math.isfinite(r.nis)]
+                good = bool(acc) and (not nis or float(np.mean(nis)) <= c.lost_nis_per_dof)
+        if good is None:
+            return
+        if good:
+            self._good_ns = t_ref
+            self._bad_since_ns = None
+            return
+        if self._bad_since_ns is None:
+            self._bad_since_ns = t_ref
+        if self._good_ns is not None and t_ref - self._good_ns > c.lost_after_s * NS:
+            self._declare_lost()
+
+    def _declare_lost(self) -> None:
+        if self._lost:
+            return
+        self.counters.lost += 1
+        self._lost = True
+        if self.is_pf and self.config.pf_init == "global":
+            att = self._att
+            if att is not None:
+                c = self.config
+                b = self.adapter.belief()
+                self.estimator.global_init(
+                    c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
+                    heading_offset_rad=float(b.x[State.HDG_OFF]),
+                    heading_offset_sigma_rad=c.heading_offset_sigma_rad, others=b,
+                    t_ns=self.adapter.t_ns)
+                self.counters.resets += 1
+                self._history.begin(self.adapter)
+                self._lost = False
+                self._good_ns = self.adapter.t_ns
+                self._bad_since_ns = None
+
+    # Outputs ---------------------------------------------------------------------------------
+
+    def _output(self, t: int) -> list[StepOutput]:
+        c = self.config
+        if self._history.end_ns != t:
+            return []
+        if self._last_output_ns is not None and t - self._last_output_ns < c.output_period_s * NS:
+            return []
+        try:
+            b = self.adapter.belief()
+        except ValueError:
+            self.counters.invalid_belief += 1
+            return []
+        speed = math.hypot(float(b.x[State.VX]), float(b.x[State.VY]))
+        if speed > c.max_speed_mps:
+            self.counters.absurd_velocity += 1
+            if self._fixed or self.is_pf:
+                self._declare_lost()
+        fixed = self._fixed
+        if self.is_pf:
+            fixed = max(b.std(State.X), b.std(State.Y)) < c.pf_fixed_sigma_m
+            if fixed and not self._fixed:
+                self._fixed = True
+                self.first_fix_t_ns = t
+                self.counters.initialisations += 1
+        self._last_output_ns = t
+        out = StepOutput(t, b, tuple(self._pending), fixed)
+        self._pending = []
+        return [out]
+
+
+def _deskew_points(body: NDArray[np.float64], ping_index: NDArray[np.intp],
+                   deskew: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``p_ref = d + R(δψ) p`` for points ``(N, 2)`` of pings ``ping_index`` (de-skew rows)."""
+    if len(body) == 0:
+        return body
+    d = deskew[ping_index]
+    cs, sn = np.cos(d[:, 2]), np.sin(d[:, 2])
+    return np.stack([d[:, 0] + cs * body[:, 0] - sn * body[:, 1],
+                     d[:, 1] + sn * body[:, 0] + cs * body[:, 1]], axis=-1)
