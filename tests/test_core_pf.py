@@ -195,7 +195,7 @@ def test_resampling_keeps_the_mean_and_ess_is_right(l_field: LikelihoodField) ->
     before = pf.belief
     pf.roughening = 0.0
     pf.jitter_floor = np.zeros(DIM)
-    assert pf._maybe_resample(inject=0)  # ESS < N/2 here: it resamples
+    assert pf._maybe_resample()  # ESS < N/2 here: it resamples
     after = pf.belief
     assert pf.ess == pytest.approx(n)
     sd = np.sqrt(np.diag(before.P))
@@ -243,12 +243,53 @@ def test_kidnap_is_recovered_by_injection(l_field: LikelihoodField) -> None:
     pf.global_init(L_POOL, truth[2], math.radians(3.0), n=10_000)
     rng = np.random.default_rng(12)
     assert run_static(pf, L_POOL, truth, 30, rng)[-1] < 0.05
+    assert pf.counters["injections"] == 0  # none while the cloud explains the echoes
     kidnapped = np.array([2.5, 5.5, 0.3])  # 5.7 m away, same heading
     errors = run_static(pf, L_POOL, kidnapped, 12, rng)
     assert pf.counters["injections"] > 0
-    assert min(errors) < 0.05 and errors[-1] < 0.05, errors
     first_ok = next(i for i, e in enumerate(errors) if e < 0.1)
-    assert first_ok <= 8, errors
+    assert first_ok <= 5, errors  # measured: the 4th update (index 3) for 10 of 10 seeds
+    # Once back, it stays back: injected strays are weighed before the belief is read.
+    assert max(errors[first_ok:]) < 0.1 and errors[-1] < 0.05, errors
+    assert pose_error(pf, kidnapped)[1] < math.radians(1.0)
+
+
+def test_tracks_a_turning_vehicle_with_an_honest_covariance(rect_field: LikelihoodField) -> None:
+    """A circle of 1.5 m radius at 0.3 m/s (11.5°/s) near the x = 25 wall, IMU at 25 Hz with
+    noise, echoes every 0.5 s. While the wall is beyond the 5 m range x is unobservable: the
+    error grows (to ~0.2 m) but stays inside the reported 3σ; once the wall is back it is
+    corrected."""
+    rng = np.random.default_rng(24)
+    centre, radius, speed = np.array([20.0, 3.5]), 1.5, 0.3
+    rate = speed / radius
+
+    def truth(t: float) -> tuple[np.ndarray, np.ndarray]:
+        th = rate * t
+        p = centre + radius * np.array([math.cos(th), math.sin(th)])
+        return np.array([p[0], p[1], th + math.pi / 2]), speed * np.array([-math.sin(th),
+                                                                          math.cos(th)])
+
+    p0, v0 = truth(0.0)
+    P = np.diag([0.05, 0.05, 0.02, 0.05, 0.05, 0.01, 0.01, 0.01, 0.1]) ** 2
+    pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(25), rect_field,
+                           belief=Belief(0, np.r_[p0, v0, 0, 0, 0, 1.0], P))
+    accel_body = np.array([0.0, speed**2 / radius])  # centripetal, to the right (FRD +y)
+    errors, sigmas = [], []
+    for k in range(1, 751):  # 30 s at 25 Hz
+        u = MotionInput(accel_body + 0.03 * rng.standard_normal(2),
+                        rate + math.radians(0.1) * rng.standard_normal())
+        assert pf.propagate(u, k * 40_000_000)
+        if k % 12 == 0:
+            pose, _ = truth(k * 0.04)
+            assert pf.update_echoes(echoes(RECT, pose, 50, rng), pf.t_ns).accepted
+            b = pf.belief
+            errors.append(np.abs(b.x[:2] - pose[:2]))
+            sigmas.append(np.sqrt(np.diag(b.P)[:2]))
+    e, sd = np.array(errors), np.array(sigmas)
+    assert np.all(e <= 3 * sd + 0.01), np.c_[e, sd]
+    assert e[:, 0].max() > 0.05  # the unobservable stretch is really there (test would notice)
+    assert np.hypot(*e[-1]) < 0.03
+    assert pf.counters["injections"] == 0
 
 
 # ------------------------------------------------------------------------- measurement updates
@@ -406,3 +447,13 @@ def test_reset_init_from_and_snapshot(l_field: LikelihoodField) -> None:
     pf.restore(snap)
     np.testing.assert_array_equal(pf.particles, snap.particles)
     assert pf.t_ns == 123
+
+
+def test_propagate_and_mean_pose_agree_with_predict_and_belief() -> None:
+    a, b = _gaussian_pf(2000, 23), _gaussian_pf(2000, 23)
+    u = MotionInput(np.array([0.1, -0.05]), 0.2)
+    assert a.propagate(u, 10**9)
+    belief = b.predict(u, 10**9)
+    np.testing.assert_array_equal(a.particles, b.particles)
+    np.testing.assert_allclose(a.mean_pose(), belief.x[:3], atol=1e-12)
+    assert not a.propagate(u, 10**9)  # same time: refused

@@ -57,16 +57,28 @@ CDF's last entry below the last position (an offset within ``~N·1e-16`` of 1: r
 when forced); the tests check both give the same indices for the same offset.
 
 After resampling the copies are *roughened* (the regularised PF of Musso, Oudjane & Le Gland
-2001, Gordon et al. 1993's roughening with the cloud's covariance): ``x_i += h L ε_i + f ⊙ η_i``,
-``L Lᵀ = Ĉ`` the covariance of the resampled cloud over all states, ``ε_i, η_i ~ N(0, I)``.
-Keeping the correlations matters: a yaw error trades against a position shift along the
-likelihood's ridge, and independent per-state jitter could not follow it (measured: clouds stuck
-1.4° off after a kidnap with per-state jitter, none with the full covariance). ``h =
-roughening`` (default 0.2: the variance grows by 4 % per resampling, well below the optimal
-Gaussian kernel's ``h ≈ 0.33`` for 3 effective dimensions at N = 2000, which over-smooths); the
-floors ``f`` (2 mm, 0.05°, 1 mm/s) keep duplicates apart when the cloud has collapsed.
-(Capping each state's width for spread-out, multi-modal clouds was tried and measured slower to
-converge and to recover, so the kernel is the plain global one.)
+2001; Gordon et al. 1993's roughening with the cloud's covariance): ``x_i += L ε_i``,
+``ε_i ~ N(0, I)``, ``L Lᵀ = h² D Ĉ D + diag(f²)``, with
+
+* ``Ĉ`` the covariance of the resampled cloud over all states. Keeping its correlations matters:
+  a yaw error trades against a position shift along the likelihood's ridge, which independent
+  per-state jitter cannot follow (measured during development: clouds stuck 1.4° off after a
+  kidnap with per-state jitter, none with the full covariance).
+* ``h = roughening`` (0.2: +4 % variance per resampling, below the optimal Gaussian kernel's
+  ``h ≈ 0.33`` for 3 effective dimensions at N = 2000, which over-smooths) after an update, and
+  ``h = stage_roughening`` (0.5) between progressive-correction stages, where the cloud must
+  explore (0.2 there left yaw errors of up to 2.5° after a kidnap, 1.0 destroyed the stages'
+  information; measured over 10 seeds).
+* ``D = diag(min(1, cap_j / (h √Ĉ_jj)))``: per-state caps on the kernel width (0.1 m, 2°,
+  0.1 m/s), because the covariance of a cloud still spread over the pool measures the distance
+  between its modes, not their width (with a 90° heading prior, uncapped stages merged the modes
+  and converged 7 m off in 3 of 6 seeds; capped, 6 of 6 within 1 cm).
+* between stages only, no cross-covariance between the block (X, Y, YAW, HDG_OFF) and the block
+  (VX, VY, BAX, BAY, Z): a lost cloud dragged across the map by the stages would otherwise drag
+  its velocities along (measured: a 6 cm/s bias inherited by the injected particles after a
+  kidnap, 13 cm off for 10 updates). After an update the full covariance is kept, as the
+  position–velocity correlation carries the tracking when a wall is out of range.
+* ``f`` the floors (2 mm, 0.05°, 1 mm/s) that keep duplicates apart in a collapsed cloud.
 
 Recovery (augmented MCL, Thrun et al., *Probabilistic Robotics* §8.3.5)
 -----------------------------------------------------------------------
@@ -82,10 +94,15 @@ and a fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of
 (``PoolMap.contains``) with the yaw from the heading prior when one is set
 (:meth:`ParticleEstimator.set_heading_prior`, dead-reckoned by ``ψ̇ Δt`` in every predict), else
 the yaw of a particle drawn by weight; the other states are copied from particles drawn by
-weight. Unlike AMCL the averages are not zeroed after an injection (that would forget the
-"localised" level right after a kidnap), the injection is capped per update, and it happens
-whenever due, not only when the ESS triggers a resampling (after a kidnap every particle is
-equally wrong, so the ESS stays high).
+weight. The replacement happens at the start of the *next* echo update (the rest of the cloud is
+resampled to ``N − k``, all weights equal), so the new particles are weighed by echoes before the
+belief is read: injected at the end of an update, ~10 % of particles strewn over the pool would
+pull the mean tens of centimetres off for as long as the injection lasts (measured: 0.3 m for
+12 updates after a recovered kidnap). ``w_avg`` is taken over the cloud before the injection,
+so the injected particles cannot sustain their own injection. Unlike AMCL the averages are not
+zeroed after an injection (that would forget the "localised" level right after a kidnap), the
+injection is capped per update, and it happens whenever due, not only when the ESS triggers a
+resampling (after a kidnap every particle is equally wrong, so the ESS stays high).
 
 Global localisation
 -------------------
@@ -93,8 +110,8 @@ Global localisation
 the yaw from the compass prior: ``ψ_i = compass − map_heading − b_i + ε_i``,
 ``b_i ~ N(offset, σ_b²)`` (stored as HDG_OFF), ``ε_i ~ N(0, σ_compass²)``. A yaw prior is what
 resolves a rectangle's 180° twin: the twin's particles are never drawn. A cloud larger than
-``n_particles`` shrinks to ``n_particles`` at the first resampling after its position spread
-falls below ``shrink_std_m``.
+``n_particles`` is resampled down to ``n_particles`` at the end of the first update after which
+its position spread is below ``shrink_std_m``.
 
 Limitation: a PF handles precise measurements of weakly coupled, slowly moving states (depth,
 compass offset) poorly; the cloud's spread in them comes only from the process noise and
@@ -135,6 +152,13 @@ _ABSURD = 1e6
 no pool is a thousand kilometres wide, and it keeps the covariance sums far from overflow."""
 _DEFAULT_JITTER_FLOOR = {
     State.X: 2e-3, State.Y: 2e-3, State.YAW: math.radians(0.05), State.VX: 1e-3, State.VY: 1e-3,
+}
+_KERNEL_BLOCKS = np.zeros((DIM, DIM))
+for _block in ((State.X, State.Y, State.YAW, State.HDG_OFF),
+               (State.VX, State.VY, State.BAX, State.BAY, State.Z)):
+    _KERNEL_BLOCKS[np.ix_(_block, _block)] = 1.0
+_DEFAULT_JITTER_CAP = {
+    State.X: 0.1, State.Y: 0.1, State.YAW: math.radians(2.0), State.VX: 0.1, State.VY: 0.1,
 }
 _DEFAULT_OTHERS_SIGMA = {
     State.VX: 0.05, State.VY: 0.05, State.BAX: 0.01, State.BAY: 0.01, State.Z: 0.05,
@@ -195,6 +219,7 @@ class ParticleSnapshot:
     w_slow: float
     w_fast: float
     heading_prior: tuple[float, float] | None
+    pending_injection: int = 0
 
 
 class ParticleEstimator:
@@ -219,6 +244,8 @@ class ParticleEstimator:
         covariance square root (correlations kept).
     jitter_floor
         Minimum jitter per state ``(DIM,)`` (state units); default 2 mm, 0.05°, 1 mm/s.
+    jitter_cap
+        Maximum kernel width per state ``(DIM,)``; default 0.1 m, 2°, 0.1 m/s, others unbounded.
     alpha_slow, alpha_fast
         Averaging rates of the recovery's ``w_slow`` and ``w_fast`` (per echo update).
     max_injection_fraction, min_injection_fraction
@@ -231,6 +258,8 @@ class ParticleEstimator:
         Progressive correction: each stage keeps the ESS at or above ``progressive_ess · N``;
         at most ``max_stages`` stages (the last applies whatever remains). ``max_stages=1``
         turns it off.
+    stage_roughening
+        Kernel width ``h`` of the roughening between progressive stages.
     """
 
     def __init__(
@@ -244,13 +273,15 @@ class ParticleEstimator:
         resample_threshold: float = 0.5,
         roughening: float = 0.2,
         jitter_floor: ArrayLike | None = None,
+        jitter_cap: ArrayLike | None = None,
         alpha_slow: float = 0.02,
         alpha_fast: float = 0.3,
-        max_injection_fraction: float = 0.1,
-        min_injection_fraction: float = 0.01,
+        max_injection_fraction: float = 0.2,
+        min_injection_fraction: float = 0.1,
         shrink_std_m: float = 0.5,
         progressive_ess: float = 0.25,
         max_stages: int = 6,
+        stage_roughening: float = 0.5,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
@@ -284,6 +315,16 @@ class ParticleEstimator:
                     f"jitter_floor must be {DIM} finite values ≥ 0, got {floor.tolist()}"
                 )
         self.jitter_floor = floor
+        cap = np.full(DIM, np.inf)
+        for k, v in _DEFAULT_JITTER_CAP.items():
+            cap[k] = v
+        if jitter_cap is not None:
+            cap = np.asarray(jitter_cap, dtype=np.float64).reshape(-1)
+            if cap.shape != (DIM,) or np.any(np.isnan(cap)) or np.any(cap <= 0):
+                raise ValueError(
+                    f"jitter_cap must be {DIM} values > 0 (inf allowed), got {cap.tolist()}"
+                )
+        self.jitter_cap = cap
         self.alpha_slow = float(alpha_slow)
         self.alpha_fast = float(alpha_fast)
         self.max_injection_fraction = float(max_injection_fraction)
@@ -294,6 +335,7 @@ class ParticleEstimator:
                              f"{progressive_ess!r}, {max_stages!r}")
         self.progressive_ess = float(progressive_ess)
         self.max_stages = int(max_stages)
+        self.stage_roughening = float(stage_roughening)
         self.last_stages = 0
         """Progressive-correction stages of the last update."""
         self._counters = dict.fromkeys(_COUNTERS, 0)
@@ -305,6 +347,7 @@ class ParticleEstimator:
         self.w_slow = 0.0
         self.w_fast = 0.0
         self._heading_prior: tuple[float, float] | None = None  # (map yaw, variance)
+        self._pending_injection = 0
         self.echo_quality = math.nan
         """Per-point geometric-mean likelihood of the last echo update under the prior cloud."""
         if belief is not None:
@@ -374,6 +417,15 @@ class ParticleEstimator:
         yaw = float(np.pi - np.mod(np.pi - yaw_rad, 2 * np.pi))
         self._heading_prior = (yaw, float(sigma_rad) ** 2)
 
+    def mean_pose(self) -> NDArray[np.float64]:
+        """Weighted mean ``(x, y, yaw)`` (circular yaw) without the covariance (for de-skewing)."""
+        self._require()
+        w = np.exp(self._logw)
+        xy = w @ self._x[:, :2]
+        yaw = math.atan2(float(w @ np.sin(self._x[:, State.YAW])),
+                         float(w @ np.cos(self._x[:, State.YAW])))
+        return np.array([xy[0], xy[1], yaw])
+
     @property
     def belief(self) -> Belief:
         """Weighted mean and covariance of the cloud (circular mean for the angles)."""
@@ -397,7 +449,7 @@ class ParticleEstimator:
     def snapshot(self) -> ParticleSnapshot:
         """The full filter state (copies), for :meth:`restore`."""
         return ParticleSnapshot(self._t_ns, self._x.copy(), self._logw.copy(), self.w_slow,
-                                self.w_fast, self._heading_prior)
+                                self.w_fast, self._heading_prior, self._pending_injection)
 
     def restore(self, s: ParticleSnapshot) -> None:
         """Return to a :meth:`snapshot` (not counted as a reset)."""
@@ -406,6 +458,7 @@ class ParticleEstimator:
         self._logw = s.log_weights.copy()
         self.w_slow, self.w_fast = s.w_slow, s.w_fast
         self._heading_prior = s.heading_prior
+        self._pending_injection = s.pending_injection
         self._changed()
 
     # Initialisation ------------------------------------------------------------------------
@@ -447,6 +500,7 @@ class ParticleEstimator:
         self._logw = lw - logsumexp(lw)
         self._t_ns = int(t_ns)
         self.w_slow = self.w_fast = 0.0
+        self._pending_injection = 0
         self._changed()
 
     def global_init(
@@ -530,14 +584,20 @@ class ParticleEstimator:
     def predict(self, u: MotionInput, t_ns: int) -> Belief:
         """Propagate every particle to ``t_ns`` under ``u`` with sampled process noise; refused
         (cloud unchanged, counted) when ``t_ns`` is not after the current time or ``u`` is not
-        finite."""
+        finite. Returns the belief (:meth:`propagate` skips forming it)."""
+        self.propagate(u, t_ns)
+        return self.belief
+
+    def propagate(self, u: MotionInput, t_ns: int) -> bool:
+        """:meth:`predict` without forming the belief (its weighted covariance is a quarter of
+        a predict's cost); true when the step was applied."""
         self._require()
         if t_ns <= self._t_ns:
             self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
-            return self.belief
+            return False
         if not u.finite:
             self._counters["bad_input"] += 1
-            return self.belief
+            return False
         dt = (t_ns - self._t_ns) * 1e-9
         w = np.exp(self._logw)
         mean = w @ self._x
@@ -548,7 +608,7 @@ class ParticleEstimator:
         x = wrap_state(x)
         if not self._keep_finite(x):
             self._counters["numerical"] += 1
-            return self.belief
+            return False
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
             # Dead-reckon the yaw prior with the model's ψ' = ψ + ψ̇ Δt and its noise.
@@ -557,7 +617,7 @@ class ParticleEstimator:
             self._heading_prior = (yaw, var + float(Q[State.YAW, State.YAW]))
         self._counters["predicts"] += 1
         self._changed()
-        return self.belief
+        return True
 
     def _keep_finite(self, x: NDArray[np.float64]) -> bool:
         """Install ``x`` as the cloud, replacing unusable rows (non-finite or absurd) by copies of
@@ -624,7 +684,7 @@ class ParticleEstimator:
         if not self._progressive(ll, lambda x: np.asarray(model.log_likelihood(z, R, x))):
             return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
                                 y, S, nis)
-        self._maybe_resample(inject=0)
+        self._maybe_resample()
         self._counters["accepted"] += 1
         return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
 
@@ -650,14 +710,31 @@ class ParticleEstimator:
             return UpdateReport(t_ns, "echoes", False, "no finite echo points", empty_y, empty_s,
                                 math.nan)
         self._counters["echo_updates"] += 1
-        ll = self.field.log_likelihood(pts, self._x)
-        # Recovery statistic: weighted mean of the per-point geometric-mean likelihood.
-        per_point = ll * (self.field.tempering_k / len(pts))
+        field = self.field
+        ll = field.log_likelihood(pts, self._x)
+        # Recovery statistic of the cloud as it stands (before any injection, so that injected
+        # particles cannot sustain their own injection): weighted mean of the per-point
+        # geometric-mean likelihood.
+        per_point = ll * (field.tempering_k / len(pts))
         finite = np.isfinite(per_point)
         w_avg = 0.0
         if np.any(finite):
             w_avg = float(np.exp(logsumexp(self._logw[finite] + per_point[finite])))
-        field = self.field
+        injected = 0
+        if self._pending_injection > 0 and self._pool is not None:
+            # The injection decided by the previous echo update enters the prior here, so that
+            # the new particles are weighed by these echoes before anyone reads the belief.
+            injected = min(self._pending_injection, len(self._x) - 1)
+            w = np.exp(self._logw)
+            idx = systematic_resample(w, len(self._x) - injected, self.rng)
+            fresh = self._injected(injected, w)
+            ll = np.concatenate([ll[idx], field.log_likelihood(pts, fresh)])
+            self._x = np.concatenate([self._x[idx], fresh])
+            self._logw = np.full(len(self._x), -math.log(len(self._x)))
+            self._counters["injections"] += 1
+            self._counters["injected_particles"] += injected
+            self._changed()
+        self._pending_injection = 0
         if not self._progressive(ll, lambda x: field.log_likelihood(pts, x)):
             self._counters["echo_rejected"] += 1
             return UpdateReport(t_ns, "echoes", False, "no particle has a finite likelihood",
@@ -673,14 +750,15 @@ class ParticleEstimator:
             frac = min(self.max_injection_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
             if frac < self.min_injection_fraction:
                 frac = 0.0
-        n_inject = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
+        self._pending_injection = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
         ess = self.ess
-        resampled = self._maybe_resample(inject=n_inject)
+        resampled = self._maybe_resample()
         reason = (f"{len(pts)} points, per-point likelihood {w_avg:.3g}, w_fast/w_slow "
                   f"{self.w_fast / self.w_slow if self.w_slow > 0 else math.nan:.3f}, ESS {ess:.0f}"
                   f"{f', {self.last_stages} stages' if self.last_stages > 1 else ''}"
                   f"{', resampled' if resampled else ''}"
-                  f"{f', injected {n_inject}' if n_inject else ''}")
+                  f"{f', injected {injected}' if injected else ''}"
+                  f"{f', {self._pending_injection} to inject' if self._pending_injection else ''}")
         return UpdateReport(t_ns, "echoes", True, reason, empty_y, empty_s, math.nan)
 
     def _progressive(self, ll: NDArray[np.float64],
@@ -705,7 +783,7 @@ class ParticleEstimator:
             remaining -= beta
             if remaining <= 1e-9:
                 break
-            self._resample_roughen(len(self._x))
+            self._resample_roughen(len(self._x), self.stage_roughening, stage=True)
             ll = np.asarray(evaluate(self._x), dtype=np.float64)
             ll = np.where(np.isnan(ll), -np.inf, ll)
         self._counters["stages"] += self.last_stages
@@ -758,35 +836,43 @@ class ParticleEstimator:
 
     # Resampling ----------------------------------------------------------------------------
 
-    def _maybe_resample(self, inject: int) -> bool:
-        """Resample when the ESS is low or particles are to be injected; roughen; inject."""
+    def _maybe_resample(self) -> bool:
+        """Resample (and roughen) when the ESS is low; a cloud larger than ``n_particles`` is
+        resampled down to it as soon as it has converged."""
         n = len(self._x)
-        if inject == 0 and self.ess >= self.resample_threshold * n:
-            return False
-        w = np.exp(self._logw)
         target = n
         if n > self.n_particles:
+            w = np.exp(self._logw)
             _, cov, _ = _weighted_mean_cov(self._x[:, :2], w, np.zeros(2, dtype=bool))
             if math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)) < self.shrink_std_m:
                 target = self.n_particles
-        inject = min(inject, target - 1)
-        extra = self._injected(inject, w) if inject > 0 else None
-        self._resample_roughen(target - inject)
-        if extra is not None:
-            self._x = np.concatenate([self._x, extra])
-            self._logw = np.full(len(self._x), -math.log(len(self._x)))
-            self._counters["injections"] += 1
-            self._counters["injected_particles"] += inject
+        if target == n and self.ess >= self.resample_threshold * n:
+            return False
+        self._resample_roughen(target)
         return True
 
-    def _resample_roughen(self, n: int) -> None:
-        """Systematic resampling to ``n`` equally weighted particles, then roughening."""
+    def _resample_roughen(self, n: int, h: float | None = None, stage: bool = False) -> None:
+        """Systematic resampling to ``n`` equally weighted particles, then roughening with the
+        kernel width ``h`` (default :attr:`roughening`)."""
+        h = self.roughening if h is None else h
         idx = systematic_resample(np.exp(self._logw), n, self.rng)
         x = self._x[idx]
         _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
-        L = _sqrt_psd(cov)
-        x += self.roughening * (self.rng.standard_normal(x.shape) @ L.T)
-        x += self.rng.standard_normal(x.shape) * self.jitter_floor
+        # Cap each state's kernel width (D Ĉ D keeps the correlations): the covariance of a
+        # cloud still spread over the pool measures the distance between its modes, not their
+        # width, and an uncapped kernel would smear the modes into each other.
+        width = h * np.sqrt(np.diag(cov))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = np.where(width > self.jitter_cap, self.jitter_cap / width, 1.0)
+        kernel = h**2 * cov * np.outer(d, d)
+        if stage:
+            # Between progressive stages: pose and heading offset in one block, velocity, biases
+            # and depth in the other, so that a cloud dragged across the map by a poor fit does
+            # not drag its velocities along.
+            kernel *= _KERNEL_BLOCKS
+        # One draw from N(0, kernel + diag(f²)): the kernel and the floor together.
+        L = _sqrt_psd(kernel + np.diag(self.jitter_floor**2))
+        x += self.rng.standard_normal(x.shape) @ L.T
         self._x = wrap_state(x)
         self._logw = np.full(n, -math.log(n))
         self._counters["resamples"] += 1
