@@ -11,12 +11,17 @@ Figures (medians over repeats, the shared machine is noisy: compare within one r
   converged cloud: with progressive correction (default) and single-stage (``max_stages=1``);
   also ``predict`` alone and a wall-line ``update``.
 
-    .venv/bin/python bench/pf_speed.py [--repeats 20]
+``--blas-threads 1`` limits BLAS to one thread (threadpoolctl) for comparison: the PF keeps its
+matrix products below OpenBLAS's multithreading threshold, because on a shared 2-core machine
+the spinning worker threads slowed the update several-fold; both settings should now agree.
+
+    .venv/bin/python bench/pf_speed.py [--repeats 20] [--blas-threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import statistics
 import time
@@ -117,6 +122,11 @@ def cycle_figures(n: int, stages: int, field: LikelihoodField, repeats: int) -> 
     pf.global_init(RECT, 0.0, math.radians(5.0), n=max(n, 20000))
     clock = {"t": 0}
     used: list[int] = []
+    t0 = time.perf_counter()
+    clock["t"] += 100_000_000
+    pf.predict(MotionInput.zero(), clock["t"])
+    pf.update_echoes(echo_points(rng), clock["t"])
+    first_ms, first_stages = 1e3 * (time.perf_counter() - t0), pf.last_stages
 
     def step() -> None:
         clock["t"] += 100_000_000
@@ -141,7 +151,9 @@ def cycle_figures(n: int, stages: int, field: LikelihoodField, repeats: int) -> 
     err = float(np.hypot(*(pf.belief.x[:2] - TRUTH[:2])))
     return (f"  N={n:>5} max_stages={stages}: predict+update_echoes {cyc:6.2f}"
             f" (stages median {statistics.median(used):.0f}, max {max(used)})"
-            f"   predict {pred:5.2f}   wall update {upd:5.2f}   error {100 * err:.1f} cm")
+            f"   predict {pred:5.2f}   wall update {upd:5.2f}   error {100 * err:.1f} cm"
+            f"   | first update after global init ({max(n, 20000)} particles):"
+            f" {first_ms:.0f} ms, {first_stages} stages")
 
 
 def cycle(repeats: int) -> None:
@@ -155,10 +167,22 @@ def cycle(repeats: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--blas-threads", type=int, default=0,
+                    help="BLAS thread limit for the PF figures (0: library default)")
     args = ap.parse_args()
     field_build(args.repeats)
-    lookup(args.repeats)
-    cycle(args.repeats)
+    limit: contextlib.AbstractContextManager[object] = contextlib.nullcontext()
+    if args.blas_threads > 0:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # optional: comes with scikit-learn
+            print("\n(threadpoolctl not installed: BLAS threads left at the library default)")
+        else:
+            limit = threadpool_limits(limits=args.blas_threads, user_api="blas")
+    print(f"\nBLAS threads: {args.blas_threads or 'library default'}")
+    with limit:
+        lookup(args.repeats)
+        cycle(args.repeats)
 
 
 if __name__ == "__main__":

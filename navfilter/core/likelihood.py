@@ -63,8 +63,11 @@ from sonar.poolmap import PoolMap
 
 Interpolation = Literal["bilinear", "nearest"]
 
-_CHUNK_ELEMENTS = 1 << 17
-"""Particles × points per chunk: the (n, M, 4) float32 patch gather stays in cache (2 MB)."""
+_CHUNK_ELEMENTS = 1 << 15
+"""Particles × points per chunk: the (n, M, 4) float32 patch gather stays in cache (0.5 MB),
+and the transform's matrix product (2n × 3 × M ≈ 2·10⁵) stays under OpenBLAS's multithreading
+threshold (m·n·k < 262 144): on a shared 2-core machine its spinning worker threads made the
+lookup up to 8× slower (measured 24 ms against 3 ms for 2 000 particles × 200 points)."""
 
 
 def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np.float64]:

@@ -127,7 +127,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import logsumexp
 
 from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import Measurement, UpdateReport
@@ -182,9 +181,49 @@ def systematic_resample(weights: ArrayLike, n: int, rng: np.random.Generator) ->
     return systematic_indices(weights, n, float(rng.random()))
 
 
+_GEMM_ELEMENTS = 200_000
+"""Largest m·n·k of one matrix product here: below OpenBLAS's multithreading threshold
+(262 144). The PF's products are small and memory-bound; on a shared 2-core machine OpenBLAS's
+spinning worker threads slowed a 10 000-particle predict from 3.5 to 8.5 ms (measured)."""
+
+
+def _wsum(w: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``Σ_i w_i x_i`` over axis 0 (einsum: no BLAS call, see ``_GEMM_ELEMENTS``)."""
+    return np.asarray(np.einsum("n,n...->...", w, x))
+
+
+def _matmul_rows(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a @ b`` for a tall ``a`` (N, k), in row blocks that keep each product single-threaded."""
+    rows = max(1, _GEMM_ELEMENTS // max(1, a.shape[1] * b.shape[1]))
+    if len(a) <= rows:
+        return np.asarray(a @ b)
+    return np.concatenate([a[i:i + rows] @ b for i in range(0, len(a), rows)])
+
+
+def logsumexp(a: NDArray[np.float64]) -> float:
+    """``log Σ exp a_i`` without overflow (``−inf`` when every term is ``−inf`` or ``a`` is
+    empty; NaN propagates)."""
+    if a.size == 0:
+        return -math.inf
+    m = float(np.max(a))
+    if not math.isfinite(m):
+        return m
+    return m + math.log(float(np.sum(np.exp(a - m))))
+
+
+def _ess_of(log_weights: NDArray[np.float64]) -> float:
+    """``(Σ w)² / Σ w²`` of unnormalised log-weights (the ESS; 0 when none is finite)."""
+    m = float(np.max(log_weights))
+    if not math.isfinite(m):
+        return 0.0
+    w = np.exp(log_weights - m)
+    s = float(np.sum(w))
+    return s * s / float(np.einsum("i,i->", w, w))  # einsum: ddot threads above 10⁴
+
+
 def _circular_mean(a: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
     """Weighted circular mean of angles ``a`` (N, k) over axis 0."""
-    return np.asarray(np.arctan2(w @ np.sin(a), w @ np.cos(a)))
+    return np.asarray(np.arctan2(_wsum(w, np.sin(a)), _wsum(w, np.cos(a))))
 
 
 def _weighted_mean_cov(
@@ -192,13 +231,18 @@ def _weighted_mean_cov(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """``(mean, cov, residuals)``: weighted mean (circular on ``angular`` columns) and the
     weighted covariance of the (wrapped) residuals about it."""
-    mean = w @ x
+    mean = _wsum(w, x)
     if np.any(angular):
         mean[angular] = _circular_mean(x[:, angular], w)
     e = x - mean
     if np.any(angular):
         e[:, angular] = np.pi - np.mod(np.pi - e[:, angular], 2.0 * np.pi)
-    cov = (e * w[:, None]).T @ e
+    ew = e * w[:, None]
+    k = e.shape[1]
+    rows = max(1, _GEMM_ELEMENTS // max(1, k * k))
+    cov = np.zeros((k, k))
+    for i in range(0, len(e), rows):  # row blocks: single-threaded products
+        cov += ew[i:i + rows].T @ e[i:i + rows]
     return mean, 0.5 * (cov + cov.T), e
 
 
@@ -383,7 +427,7 @@ class ParticleEstimator:
     def ess(self) -> float:
         """Effective sample size ``1 / Σ w_i²``."""
         w = np.exp(self._logw)
-        return float(1.0 / np.dot(w, w)) if len(w) else 0.0
+        return float(1.0 / np.einsum("i,i->", w, w)) if len(w) else 0.0
 
     @property
     def t_ns(self) -> int:
@@ -421,9 +465,9 @@ class ParticleEstimator:
         """Weighted mean ``(x, y, yaw)`` (circular yaw) without the covariance (for de-skewing)."""
         self._require()
         w = np.exp(self._logw)
-        xy = w @ self._x[:, :2]
-        yaw = math.atan2(float(w @ np.sin(self._x[:, State.YAW])),
-                         float(w @ np.cos(self._x[:, State.YAW])))
+        xy = _wsum(w, self._x[:, :2])
+        yaw = math.atan2(float(_wsum(w, np.sin(self._x[:, State.YAW]))),
+                         float(_wsum(w, np.cos(self._x[:, State.YAW]))))
         return np.array([xy[0], xy[1], yaw])
 
     @property
@@ -468,7 +512,7 @@ class ParticleEstimator:
         particles with equal weights at ``belief.t_ns``; the recovery averages restart."""
         n = self.n_particles if n is None else int(n)
         L = _sqrt_psd(np.asarray(belief.P))
-        x = belief.x + self.rng.standard_normal((n, DIM)) @ L.T
+        x = belief.x + _matmul_rows(self.rng.standard_normal((n, DIM)), L.T)
         self._set_cloud(wrap_state(x), belief.t_ns)
         self._heading_prior = None
 
@@ -600,11 +644,11 @@ class ParticleEstimator:
             return False
         dt = (t_ns - self._t_ns) * 1e-9
         w = np.exp(self._logw)
-        mean = w @ self._x
+        mean = _wsum(w, self._x)
         Q = self.motion.Q(mean, u, dt)
         x = self.motion.f(self._x, u, dt)
         if np.any(Q):
-            x += self.rng.standard_normal(x.shape) @ _sqrt_psd(Q).T
+            x += _matmul_rows(self.rng.standard_normal(x.shape), _sqrt_psd(Q).T)
         x = wrap_state(x)
         if not self._keep_finite(x):
             self._counters["numerical"] += 1
@@ -797,10 +841,7 @@ class ParticleEstimator:
         target = self.progressive_ess * n
 
         def ess(b: float) -> float:
-            lw = self._logw + b * ll
-            lw = lw - logsumexp(lw)
-            w = np.exp(lw)
-            return float(1.0 / np.dot(w, w))
+            return _ess_of(self._logw + b * ll)
 
         if ess(remaining) >= target:
             return remaining
@@ -872,7 +913,7 @@ class ParticleEstimator:
             kernel *= _KERNEL_BLOCKS
         # One draw from N(0, kernel + diag(f²)): the kernel and the floor together.
         L = _sqrt_psd(kernel + np.diag(self.jitter_floor**2))
-        x += self.rng.standard_normal(x.shape) @ L.T
+        x += _matmul_rows(self.rng.standard_normal(x.shape), L.T)
         self._x = wrap_state(x)
         self._logw = np.full(n, -math.log(n))
         self._counters["resamples"] += 1
