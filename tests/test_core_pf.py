@@ -411,8 +411,10 @@ def test_bad_predicts_are_refused_and_counted() -> None:
     pf.predict(MotionInput.zero(), 5 * 10**8)  # backwards
     pf.predict(MotionInput.zero(), 10**9)  # same time
     pf.predict(MotionInput(np.array([np.nan, 0.0]), 0.0), 2 * 10**9)
+    pf.predict(MotionInput(np.array([100.0, 0.0]), 0.0), 2 * 10**9)  # 10 g
+    pf.predict(MotionInput(np.array([0.0, 0.0]), 50.0), 2 * 10**9)  # 2900°/s
     c = pf.counters
-    assert (c["time_backwards"], c["zero_dt"], c["bad_input"]) == (1, 1, 1)
+    assert (c["time_backwards"], c["zero_dt"], c["bad_input"]) == (1, 1, 3)
     np.testing.assert_array_equal(pf.particles, before)
     # A multi-second gap is allowed and only widens the cloud.
     p0 = pf.belief.P

@@ -14,8 +14,8 @@ densities over one metre of range, so the mixture is a proper density in ``d``).
 treated as independent and their log-likelihoods summed; because neighbouring beams of a scanning
 sonar share the same wall and attitude errors, the sum is *tempered* by ``1 / tempering_k``
 (``k`` neighbouring echoes count as one independent observation; ``k = 1`` is the plain product).
-A point outside the grid (farther than ``margin_m`` outside the pool's bounding box, where the
-hit term is negligible) gets the ``z_rand`` floor ``log(z_rand / max_range_m)``.
+A point outside the grid (farther than ``max(margin_m, 6 σ_hit)`` outside the pool's bounding
+box, where the hit term has vanished) gets the ``z_rand`` floor ``log(z_rand / max_range_m)``.
 
 Grid
 ----
@@ -35,16 +35,20 @@ point–segment distance, no rasterisation). Two arrays are kept:
   widening ``σ`` by a fraction of ``h``.
 
 A rasterised map with ``scipy.ndimage.distance_transform_edt`` was measured as the alternative
-(``bench/pf_speed.py`` prints both): at the same resolution it is only accurate to about one cell
-(the wall is snapped to cell centres), while the exact node distances are built in a few tens of
-ms for the 25 × 7 m pool and the interpolated distance is within a few mm of the truth near walls.
+(``bench/pf_speed.py`` prints both). At 5 cm it builds in 2–3 ms but is only accurate to about
+half a cell (walls snapped to nodes): 99th percentile error within 0.3 m of the walls 25 mm, max
+28–33 mm. The exact node distances take 40–75 ms to build for the 25 × 7 m pool (once, at
+start-up) and, interpolated, are within 0.1 mm (rectangle) and 1.1 mm (L-shaped pool) at the
+99th percentile near the walls, 11–21 mm at worst (at corners, where the distance has a kink).
 
 Cost
 ----
 ``log_likelihood`` is ``O(N M)`` in the ``N`` particles and ``M`` points, all vectorised: the
 points are subsampled evenly (in their given order, i.e. over bearing) to at most ``max_points``
-(documented cap, ``None`` for no cap), then transformed, looked up and summed in chunks of particles
-to bound memory.
+(documented cap, ``None`` for no cap), then transformed, looked up and summed in chunks of
+particles that bound memory and keep BLAS single-threaded. Measured (``bench/pf_speed.py``,
+shared 2-core machine): 200 points × 2 000 / 5 000 / 10 000 particles in ≈ 2.7 / 6.4 / 13 ms
+bilinear, ≈ 2 / 5 / 12 ms nearest.
 
 Non-finite points are dropped (and counted in :attr:`LikelihoodField.rejected_points`); a particle
 row that is not finite gets ``−inf`` (it explains nothing).
@@ -98,7 +102,7 @@ def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np
     return np.asarray(np.hypot(r[..., 0], r[..., 1]))
 
 
-@dataclass(eq=False)
+@dataclass(frozen=True, eq=False)
 class LikelihoodField:
     """Precomputed likelihood field of ``pool`` for echo points (see the module docstring).
 
@@ -123,6 +127,23 @@ class LikelihoodField:
         Cap on the points used per evaluation (evenly subsampled), ``None`` for all.
     interpolation
         ``"bilinear"`` (default) or ``"nearest"`` lookup of the log-density grid.
+
+    Attributes
+    ----------
+    origin_m
+        Map position of node ``(0, 0)`` (m).
+    shape
+        Node counts ``(nx, ny)``; arrays are indexed ``[i, j]`` with ``x = x0 + i h``.
+    signed_distance_m
+        Signed distance to the polygon boundary at the nodes (m, positive inside).
+    obstacle_distance_m
+        Distance to the nearest obstacle segment at the nodes (m, ``inf`` without obstacles).
+    log_density
+        Mixture log-density at the nodes (log of 1/m).
+    log_floor
+        Log-density of a point that explains nothing, ``log(z_rand / max_range_m)``.
+    rejected_points
+        Non-finite echo points dropped so far (the one mutable figure).
     """
 
     pool: PoolMap
@@ -135,8 +156,21 @@ class LikelihoodField:
     tempering_k: float = 1.0
     max_points: int | None = 256
     interpolation: Interpolation = "bilinear"
-    rejected_points: int = field(default=0, init=False)
-    """Non-finite echo points dropped so far."""
+    origin_m: NDArray[np.float64] = field(init=False, repr=False)
+    shape: tuple[int, int] = field(init=False)
+    signed_distance_m: NDArray[np.float64] = field(init=False, repr=False)
+    obstacle_distance_m: NDArray[np.float64] = field(init=False, repr=False)
+    has_obstacles: bool = field(init=False, repr=False)
+    log_floor: float = field(init=False, repr=False)
+    log_density: NDArray[np.float64] = field(init=False, repr=False)
+    _flat: NDArray[np.float32] = field(init=False, repr=False)
+    _patches: NDArray[np.float32] = field(init=False, repr=False)
+    _rejected: list[int] = field(init=False, repr=False, default_factory=lambda: [0])
+
+    @property
+    def rejected_points(self) -> int:
+        """Non-finite echo points dropped so far."""
+        return self._rejected[0]
 
     def __post_init__(self) -> None:
         checks = {
@@ -173,13 +207,9 @@ class LikelihoodField:
             raise ValueError(
                 f"likelihood grid of {shape} nodes is too large; raise resolution_m={h}"
             )
-        self.origin_m: NDArray[np.float64] = lo
-        """Map position of node ``(0, 0)`` (m)."""
-        self.shape: tuple[int, int] = (int(shape[0]), int(shape[1]))
-        """Node counts ``(nx, ny)``; arrays are indexed ``[i, j]`` with ``x = x0 + i h``."""
-
-        xs = lo[0] + h * np.arange(self.shape[0])
-        ys = lo[1] + h * np.arange(self.shape[1])
+        nx, ny = int(shape[0]), int(shape[1])
+        xs = lo[0] + h * np.arange(nx)
+        ys = lo[1] + h * np.arange(ny)
         nodes = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
         n_walls = len(self.pool.polygon_m)
         wall_d = np.empty(len(nodes))
@@ -191,30 +221,29 @@ class LikelihoodField:
             if len(segs) > n_walls:
                 obs_d[s : s + step] = d[:, n_walls:].min(axis=1)
         inside = self.pool.contains(nodes)
-        self.signed_distance_m: NDArray[np.float64] = np.where(inside, wall_d, -wall_d).reshape(
-            self.shape
-        )
-        """Signed distance to the polygon boundary at the nodes (m, positive inside)."""
-        self.obstacle_distance_m: NDArray[np.float64] = obs_d.reshape(self.shape)
-        """Distance to the nearest obstacle segment at the nodes (m, ``inf`` without obstacles)."""
-        self.has_obstacles: bool = len(segs) > n_walls
-
-        dist = np.minimum(wall_d, obs_d)
-        self.log_floor: float = math.log(self.z_rand / self.max_range_m)
-        """Log-density of a point that explains nothing (``log(z_rand / max_range_m)``)."""
-        self.log_density: NDArray[np.float64] = self._mixture_log_density(dist).reshape(self.shape)
-        """Mixture log-density at the nodes (log of 1/m)."""
-        self._set_lookup_tables()
-
-    def _set_lookup_tables(self) -> None:
+        log_floor = math.log(self.z_rand / self.max_range_m)
+        log_density = self._mixture_log_density(np.minimum(wall_d, obs_d)).reshape(nx, ny)
         # Two outer rings at exactly the floor: clipped off-grid coordinates read the floor.
-        v = self.log_density.astype(np.float32)
-        v[:2, :] = v[-2:, :] = v[:, :2] = v[:, -2:] = self.log_floor
-        self._flat = np.ascontiguousarray(v.ravel())
-        a = v[:-1, :-1]
-        d = v[1:, 1:] - v[1:, :-1] - v[:-1, 1:] + a
-        patches = np.stack([a, v[:-1, 1:] - a, v[1:, :-1] - a, d], -1)
-        self._patches = np.ascontiguousarray(patches.reshape(-1, 4))
+        g = log_density.astype(np.float32)
+        g[:2, :] = g[-2:, :] = g[:, :2] = g[:, -2:] = log_floor
+        a = g[:-1, :-1]
+        cross = g[1:, 1:] - g[1:, :-1] - g[:-1, 1:] + a
+        patches = np.stack([a, g[:-1, 1:] - a, g[1:, :-1] - a, cross], -1).reshape(-1, 4)
+        values = {
+            "origin_m": lo,
+            "shape": (nx, ny),
+            "signed_distance_m": np.where(inside, wall_d, -wall_d).reshape(nx, ny),
+            "obstacle_distance_m": obs_d.reshape(nx, ny),
+            "has_obstacles": len(segs) > n_walls,
+            "log_floor": log_floor,
+            "log_density": log_density,
+            "_flat": np.ascontiguousarray(g.ravel()),
+            "_patches": np.ascontiguousarray(patches),
+        }
+        for name, value in values.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     # ------------------------------------------------------------------ per-point queries
     def _mixture_log_density(self, d_m: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -275,7 +304,7 @@ class LikelihoodField:
         if q.ndim != 2 or q.shape[1] != 2:
             raise ValueError(f"points_body_m must have shape (M, 2), got {q.shape}")
         good = np.all(np.isfinite(q), axis=1)
-        self.rejected_points += int(np.count_nonzero(~good))
+        self._rejected[0] += int(np.count_nonzero(~good))
         q = q[good]
         if self.max_points is not None and len(q) > self.max_points:
             # Even spacing keeps the angular coverage of a sector (points come in bearing order).

@@ -16,7 +16,8 @@ Every particle moves by the motion model, vectorised, with process noise drawn f
     x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(x̄, u, Δt)   (eigen square root)
 
 Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
-refused and counted (``time_backwards`` / ``zero_dt``), a non-finite input too (``bad_input``).
+refused and counted (``time_backwards`` / ``zero_dt``), a non-finite or absurd input too
+(``bad_input``: beyond 5 g, 10 rad/s, 10 m/s).
 Particles that come out non-finite or absurd (any component beyond ±1e6) are replaced by copies
 of usable ones (``rejected_particles``); if none is usable the step is refused (``numerical``).
 
@@ -113,10 +114,11 @@ resolves a rectangle's 180° twin: the twin's particles are never drawn. A cloud
 ``n_particles`` is resampled down to ``n_particles`` at the end of the first update after which
 its position spread is below ``shrink_std_m``.
 
-Limitation: a PF handles precise measurements of weakly coupled, slowly moving states (depth,
-compass offset) poorly; the cloud's spread in them comes only from the process noise and
-roughening. Initialise them near their values (the ``others`` belief of :meth:`global_init`, the
-first depth sample).
+Limitation: in weakly coupled, slowly moving states (depth, compass offset, biases) the cloud's
+spread comes only from the process noise and the roughening. Progressive correction keeps a
+sharp reading from collapsing the cloud (a 3 mm depth against a 20 cm spread still gives the
+Kalman posterior, see the tests), but initialise them near their values (the ``others`` belief
+of :meth:`global_init`, the first depth sample).
 """
 
 from __future__ import annotations
@@ -294,7 +296,8 @@ class ParticleEstimator:
         Averaging rates of the recovery's ``w_slow`` and ``w_fast`` (per echo update).
     max_injection_fraction, min_injection_fraction
         Cap on the fraction of particles injected per echo update, and the fraction below which
-        nothing is injected (keeps noise in ``w_fast`` from forcing a resampling every update).
+        nothing is injected: a cloud that is broad but right (a wall coming back into range)
+        explains a scan less well on average without being lost.
     shrink_std_m
         A cloud larger than ``n_particles`` shrinks to it once its position spread (largest
         standard deviation) is below this (m).
@@ -304,6 +307,9 @@ class ParticleEstimator:
         turns it off.
     stage_roughening
         Kernel width ``h`` of the roughening between progressive stages.
+    max_accel_mps2, max_rate_rad_s, max_vz_mps
+        Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
+        input, as :class:`~navfilter.core.ekf.EkfEstimator` does.
     """
 
     def __init__(
@@ -326,6 +332,9 @@ class ParticleEstimator:
         progressive_ess: float = 0.25,
         max_stages: int = 6,
         stage_roughening: float = 0.5,
+        max_accel_mps2: float = 50.0,
+        max_rate_rad_s: float = 10.0,
+        max_vz_mps: float = 10.0,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
@@ -374,12 +383,17 @@ class ParticleEstimator:
         self.max_injection_fraction = float(max_injection_fraction)
         self.min_injection_fraction = float(min_injection_fraction)
         self.shrink_std_m = float(shrink_std_m)
+        if not (math.isfinite(stage_roughening) and stage_roughening >= 0):
+            raise ValueError(f"stage_roughening must be ≥ 0, got {stage_roughening!r}")
         if not 0.0 < progressive_ess <= 1.0 or int(max_stages) != max_stages or max_stages < 1:
             raise ValueError(f"need progressive_ess in (0, 1] and integer max_stages ≥ 1, got "
                              f"{progressive_ess!r}, {max_stages!r}")
         self.progressive_ess = float(progressive_ess)
         self.max_stages = int(max_stages)
         self.stage_roughening = float(stage_roughening)
+        self.max_accel_mps2 = float(max_accel_mps2)
+        self.max_rate_rad_s = float(max_rate_rad_s)
+        self.max_vz_mps = float(max_vz_mps)
         self.last_stages = 0
         """Progressive-correction stages of the last update."""
         self._counters = dict.fromkeys(_COUNTERS, 0)
@@ -639,7 +653,10 @@ class ParticleEstimator:
         if t_ns <= self._t_ns:
             self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
             return False
-        if not u.finite:
+        a = u.accel_body_mps2
+        if not (u.finite and abs(a[0]) <= self.max_accel_mps2 and abs(a[1]) <= self.max_accel_mps2
+                and abs(u.yaw_rate_rad_s) <= self.max_rate_rad_s
+                and abs(u.vz_mps) <= self.max_vz_mps):
             self._counters["bad_input"] += 1
             return False
         dt = (t_ns - self._t_ns) * 1e-9
