@@ -37,6 +37,17 @@ the model instead of hiding it in the noise::
 with ``v0`` the velocity the de-skew used. The update then corrects the velocity along with the
 pose, and its innovation covariance ``S`` carries the velocity's share ``G P_vv Gᵀ``, so a wall
 seen while the velocity is still uncertain is neither over-trusted nor rejected.
+
+Echoes on walls
+---------------
+A single ping's echo ``p_b`` (body frame, at the ping's own time, so nothing to de-skew) that the
+map says lies on the wall ``n(φ)·p = e`` (outward normal, map frame) gives the scalar
+:class:`EchoOnWall`::
+
+    h(x) = n·(t + R(ψ) p_b) − e,   z = 0,    ∂h/∂t = nᵀ,   ∂h/∂ψ = nᵀ J R(ψ) p_b
+
+(``J = [[0, −1], [1, 0]]``): the echo's signed distance from the wall, negative inside the pool.
+Its noise is the range noise along the normal, ``σ² cos² i`` for incidence ``i``, plus a floor.
 """
 
 from __future__ import annotations
@@ -62,6 +73,7 @@ from sonar.features import Extraction
 
 __all__ = [
     "DeskewedWall",
+    "EchoOnWall",
     "compass_measurement",
     "depth_measurement",
     "inflate_extraction",
@@ -149,6 +161,64 @@ class DeskewedWall:
     def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         H = self.base.jacobian(x)
         H[:, _V] = -self.G
+        return H
+
+    def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:
+        return wrap_residual(z, z_hat, self.angular)
+
+    def log_likelihood(
+        self, z: ArrayLike, R: ArrayLike, particles: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        X = np.atleast_2d(np.asarray(particles, dtype=np.float64))
+        return gaussian_log_likelihood(self.residual(z, self.h(X)), R)
+
+
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class EchoOnWall:
+    """One echo point ``point_body_m`` on the map wall ``n(normal_rad)·p = distance_m`` (outward
+    line, map frame): ``h(x) = n·(t + R(ψ) p_b) − e`` (module docstring)."""
+
+    normal_rad: float
+    distance_m: float
+    point_body_m: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        p = np.array(self.point_body_m, dtype=np.float64).reshape(-1)
+        if p.shape != (2,) or not (np.all(np.isfinite(p)) and math.isfinite(self.normal_rad)
+                                   and math.isfinite(self.distance_m)):
+            raise ValueError(f"EchoOnWall needs finite values, got {self.normal_rad!r}, "
+                             f"{self.distance_m!r}, {p.tolist()}")
+        p.setflags(write=False)
+        object.__setattr__(self, "point_body_m", p)
+
+    @property
+    def dim(self) -> int:
+        return 1
+
+    @property
+    def angular(self) -> tuple[bool, ...]:
+        return (False,)
+
+    def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        x = np.asarray(x, dtype=np.float64)
+        c, s = np.cos(x[..., State.YAW]), np.sin(x[..., State.YAW])
+        px, py = self.point_body_m
+        mx = x[..., State.X] + c * px - s * py
+        my = x[..., State.Y] + s * px + c * py
+        n0, n1 = math.cos(self.normal_rad), math.sin(self.normal_rad)
+        return np.asarray(n0 * mx + n1 * my - self.distance_m)[..., None]
+
+    def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        yaw = float(np.asarray(x)[State.YAW])
+        c, s = math.cos(yaw), math.sin(yaw)
+        n = np.array([math.cos(self.normal_rad), math.sin(self.normal_rad)])
+        rp = np.array([[c, -s], [s, c]]) @ self.point_body_m
+        H = np.zeros((1, len(np.asarray(x))))
+        H[0, State.X], H[0, State.Y] = n
+        H[0, State.YAW] = float(n @ (_J @ rp))
         return H
 
     def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:

@@ -67,6 +67,7 @@ re-done or reset. Nothing here raises on bad data.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import heapq
 import itertools
@@ -80,11 +81,25 @@ from numpy.typing import NDArray
 
 from imu.buffer import AttitudeHistory
 from imu.decode import AttitudeSample, DepthSample, ImuSample
-from navfilter.core.association import AssociationConfig, associate, resolve_symmetric
+from navfilter.core.association import (
+    AssociationConfig,
+    associate,
+    map_landmarks,
+    resolve_symmetric,
+)
+from navfilter.core.ekf import EkfEstimator
 from navfilter.core.gating import chi2_gate
 from navfilter.core.initialisation import InitConfig, InitialisationError, belief_from_fix
+from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import Measurement, UpdateReport, WallLine
-from navfilter.core.motion import MotionInput, euler_yaw_rate, motion_input_from
+from navfilter.core.motion import (
+    ImuDrivenPlanar,
+    ImuMotionNoise,
+    MotionInput,
+    euler_yaw_rate,
+    motion_input_from,
+)
+from navfilter.core.pf import ParticleEstimator
 from navfilter.core.state import DIM, Belief, State
 from navfilter.fusion.deskew import (
     PoseTrack,
@@ -96,6 +111,7 @@ from navfilter.fusion.deskew import (
 from navfilter.fusion.estimators import Adapter, EchoPoints, PfAdapter, adapter_for
 from navfilter.fusion.features import (
     DeskewedWall,
+    EchoOnWall,
     compass_measurement,
     depth_measurement,
     inflate_extraction,
@@ -104,8 +120,8 @@ from navfilter.fusion.features import (
 from navfilter.fusion.history import History, HistoryEntry, InputAccumulator
 from sonar.errors import SonarError
 from sonar.features import Extraction, PoseFix, WallFeature
-from sonar.geometry import GRAD_PER_TURN, SonarMount, wrap_angle
-from sonar.lines import LineConfig, detect_scan, extract_features, fit_line_tls
+from sonar.geometry import GRAD_PER_TURN, SonarMount, rotation, sample_ranges_m, wrap_angle
+from sonar.lines import LineConfig, detect_ping, detect_scan, extract_features, fit_line_tls
 from sonar.paper import PaperConfig, paper_features, paper_points
 from sonar.ping import Ping
 from sonar.poolmap import PoolMap
@@ -177,11 +193,18 @@ class PipelineConfig:
     max_speed_mps: float = 3.0
     lost_after_s: float = 6.0
     lost_nis_per_dof: float = 6.0
+    # EKF sonar updates: "walls" (sector walls, velocity-coupled) or "echoes" (each ping's echo
+    # on the wall the map predicts, at the ping's own time; every echo_stride-th ping).
+    ekf_sonar: Literal["walls", "echoes"] = "walls"
+    echo_stride: int = 1
+    echo_sigma_m: float = 0.03
+    echo_gate_m: float = 0.5
     # Particle filter.
     pf_sonar: Literal["echoes", "walls", "both"] = "echoes"
     pf_init: Literal["global", "fix"] = "global"
     pf_fixed_sigma_m: float = 0.3
     pf_lost_quality: float = 0.3
+    pf_velocity_sigma_mps: float = 0.05
 
     def __post_init__(self) -> None:
         positive = ("compass_period_s", "compass_sigma_rad", "depth_sigma_m", "history_s",
@@ -194,8 +217,8 @@ class PipelineConfig:
                 raise ValueError(f"PipelineConfig.{name} must be positive and finite, got {v!r}")
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
-                        "corner_sigma_m", "pf_lost_quality", "fix_sigma_m", "fix_sigma_rad",
-                        "fix_speed_mps")
+                        "corner_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
+                        "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps")
         for name in non_negative:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -214,15 +237,25 @@ class PipelineConfig:
                              f"{self.deskew_reference!r}")
         if self.history_s < self.reorder_window_s:
             raise ValueError("PipelineConfig.history_s must cover reorder_window_s")
+        if self.ekf_sonar not in ("walls", "echoes"):
+            raise ValueError(f"PipelineConfig.ekf_sonar must be 'walls' or 'echoes', got "
+                             f"{self.ekf_sonar!r}")
+        if self.echo_stride < 1 or not (self.echo_sigma_m > 0 and self.echo_gate_m > 0):
+            raise ValueError(f"need echo_stride ≥ 1, echo_sigma_m > 0, echo_gate_m > 0; got "
+                             f"{self.echo_stride!r}, {self.echo_sigma_m!r}, {self.echo_gate_m!r}")
         if self.time_jump_accept < 1:
             raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
 
     @staticmethod
     def for_particle_filter(pool: PoolMap, **kw: Any) -> PipelineConfig:
-        """Particle-filter defaults: batched predictions (0.1 s), snapshots every 0.5 s, de-skew to
-        the sector's last ping (the echoes then need no rewind), outputs every 0.1 s."""
-        base: dict[str, Any] = dict(predict_period_s=0.1, snapshot_period_s=0.5,
-                                    deskew_reference="end", output_period_s=0.1)
+        """Particle-filter defaults: small sectors (20 grad, about 0.5 s) so that the echoes
+        constrain the velocity often (a cloud that waits seconds between scans loses it),
+        batched predictions (0.25 s), compass and depth at 1 Hz (each update costs a weighted
+        mean and covariance of the cloud), snapshots every 0.5 s, de-skew to the completing ping
+        (the echoes then need no rewind), outputs every 0.25 s."""
+        base: dict[str, Any] = dict(predict_period_s=0.25, snapshot_period_s=0.5,
+                                    deskew_reference="end", output_period_s=0.25,
+                                    sector_grad=20, compass_period_s=1.0, depth_period_s=1.0)
         base.update(kw)
         return PipelineConfig(pool, **base)
 
@@ -339,12 +372,15 @@ class NavigationPipeline:
         self.adapter: Adapter = adapter_for(estimator)
         self.estimator = estimator
         self.is_pf = isinstance(self.adapter, PfAdapter)
+        self._echo_mode = not self.is_pf and config.ekf_sonar == "echoes"
+        self._landmarks = map_landmarks(config.pool)
+        self._n_walls = len(config.pool.walls)
         self.counters = PipelineCounters()
         c = config
         self._gate1 = chi2_gate(1, c.gate_probability)
         self._history = History(round(c.history_s * NS), round(c.snapshot_period_s * NS))
         self._track = PoseTrack()
-        self._cutter = SectorCutter(c.sector_grad)
+        self._cutter = SectorCutter(c.sector_grad, min_pings=3)
         self._attitudes = AttitudeHistory(max(round(c.track_s * NS), 1))
         self._queue: list[tuple[int, int, Any]] = []
         self._seq = itertools.count()
@@ -353,6 +389,27 @@ class NavigationPipeline:
         self._jump_run = 0
         self._reset_state()
         self.first_fix_t_ns: int | None = None
+
+    @classmethod
+    def with_ekf(cls, config: PipelineConfig, noise: ImuMotionNoise | None = None
+                 ) -> NavigationPipeline:
+        """A pipeline around a fresh :class:`~navfilter.core.ekf.EkfEstimator` (its placeholder
+        belief is replaced when the pipeline starts)."""
+        placeholder = Belief(0, np.zeros(DIM), np.eye(DIM))
+        return cls(config, EkfEstimator(ImuDrivenPlanar(noise), placeholder))
+
+    @classmethod
+    def with_particle_filter(
+        cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
+        noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
+        tempering_k: float = 2.0, **pf_kw: Any,
+    ) -> NavigationPipeline:
+        """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
+        likelihood field of the config's pool over ``range_m`` (``tempering_k``: neighbouring
+        echoes share their errors, so their log-likelihoods are tempered)."""
+        field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k)
+        est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
+        return cls(config, est)
 
     def _reset_state(self) -> None:
         c = self.config
@@ -368,10 +425,14 @@ class NavigationPipeline:
         self._last_output_ns: int | None = None
         self._pending: list[UpdateReport] = []
         self._last_assoc_rejected = 0
+        self._echo_count = 0
+        self._echo_window: collections.deque[tuple[int, bool]] = collections.deque()
+        self._ranges_cache: dict[tuple[int, int], NDArray[np.float64]] = {}
         self._pings: list[Ping] = []
         self._good_ns: int | None = None
         self._bad_since_ns: int | None = None
         self._lost = False
+        self._converged = False
         self._history.clear()
         self._track.clear()
         self._cutter.reset()
@@ -562,11 +623,13 @@ class NavigationPipeline:
             sectors = self._feed_ping(ev)
         elif isinstance(ev, Measurement):
             obs.append(ev)
-        reports = self._advance(t, obs, force=bool(sectors))
+        reports = self._advance(t, obs, force=bool(sectors) or self._echo_mode)
+        if isinstance(ev, Ping) and self._echo_mode and self._fixed and not self._lost:
+            reports += self._echo_update(ev, t)
         if new_u is not None:
             self._acc.hold(new_u, t)
         for scan in sectors:
-            reports += self._sector(scan)
+            reports += self._sector(scan, t)
         self._pending += reports
         self._track.drop_before(t - round(c.track_s * NS))
         return self._output(t)
@@ -643,7 +706,8 @@ class NavigationPipeline:
         if self.is_pf and c.pf_init == "global":
             self.estimator.global_init(
                 c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
-                heading_offset_sigma_rad=c.heading_offset_sigma_rad, others=vague, t_ns=att.t_ns)
+                heading_offset_sigma_rad=c.heading_offset_sigma_rad,
+                others=self._pf_others(vague), t_ns=att.t_ns)
         else:
             self.adapter.set_belief(vague)
         self._started = True
@@ -651,6 +715,18 @@ class NavigationPipeline:
         self._history.begin(self.adapter)
         self._track.append(att.t_ns, self.adapter.pose())
         self._good_ns = att.t_ns
+
+    def _pf_others(self, b: Belief) -> Belief:
+        """``b`` with the velocity spread of a global initialisation (``pf_velocity_sigma_mps``):
+        a sparse cloud cannot carry a wide velocity prior, the survivors of the first scan would
+        pick one at random."""
+        P = np.array(b.P)
+        x = np.array(b.x)
+        s = self.config.pf_velocity_sigma_mps
+        for i in _V:
+            P[i, :] = P[:, i] = 0.0
+            P[i, i] = s**2
+        return Belief(b.t_ns, x, P)
 
     def _pf_heading_prior(self, att: AttitudeSample) -> None:
         """Keep the particle filter's injection heading prior on the compass."""
@@ -757,7 +833,8 @@ class NavigationPipeline:
             self.counters.resets += 1
         else:
             self.counters.initialisations += 1
-            self.first_fix_t_ns = t_ref
+            if not self.is_pf:  # the particle filter's first fix is when its cloud converges
+                self.first_fix_t_ns = t_ref
         ad = self.adapter
         n = self._history.replace_at(ad, t_ref, lambda: ad.set_belief(belief),
                                      _TrackRebuilder(self._track))
@@ -768,6 +845,8 @@ class NavigationPipeline:
             self._track.append(ad.t_ns, ad.pose())
         self._fixed = True
         self._lost = False
+        self._converged = False
+        self._echo_window.clear()
         self._good_ns = t_ref
         self._bad_since_ns = None
         return True
@@ -785,20 +864,110 @@ class NavigationPipeline:
         return pose_fix(ext, c.pool, yaw_prior_rad=yaw_prior, yaw_prior_sigma_rad=yaw_sigma,
                         config=c.posefix)
 
+    # Per-ping echoes (EKF) -----------------------------------------------------------------
+
+    def _echo_update(self, p: Ping, t: int) -> list[UpdateReport]:
+        """The ping's first strong return as an :class:`EchoOnWall` on the wall the map predicts
+        along its beam (module docstring of :mod:`navfilter.fusion.features`)."""
+        c = self.config
+        self._echo_count += 1
+        if p.n_samples == 0 or self._echo_count % c.echo_stride:
+            return []
+        ranges = self._ranges_for(p)
+        try:
+            r, _strength = detect_ping(p.intensities, ranges, c.lines)
+        except SonarError:
+            self.counters.sonar_errors += 1
+            return []
+        if not math.isfinite(r):
+            return []
+        bearing = float(c.mount.bearing_rad(p.angle_grad))
+        pb = c.mount.points_body_m(bearing, r)
+        lm = self._landmarks
+        cos_max = math.cos(c.max_incidence_rad)
+        made: list[Measurement] = []
+
+        def make(ad: Adapter) -> list[Measurement]:
+            x = ad.belief().x
+            yaw = float(x[State.YAW])
+            rot = rotation(yaw)
+            head = x[[State.X, State.Y]] + rot @ c.mount.xy_m
+            rr, seg, cos_inc = c.pool.raycast(head, yaw + bearing, 1.5 * float(ranges[-1]))
+            j = int(seg[0])
+            if j < 0 or not math.isfinite(float(rr[0])) or float(cos_inc[0]) < cos_max:
+                return []
+            # Not the predicted wall (clutter, a ghost, an unmapped object) when the range is
+            # off by more than the gate widened by the position's uncertainty along the beam.
+            bel = ad.belief()
+            u = np.array([math.cos(yaw + bearing), math.sin(yaw + bearing)])
+            s_along = math.sqrt(max(float(u @ bel.P[:2, :2] @ u), 0.0))
+            if abs(float(rr[0]) - r) > c.echo_gate_m + 3.0 * s_along:
+                return []
+            lid = f"wall:{j}" if j < self._n_walls else None
+            if lid is None:  # an obstacle: the face looking at the head
+                k = j - self._n_walls
+                u = np.array([math.cos(yaw + bearing), math.sin(yaw + bearing)])
+                faces = [i for i, w in enumerate(lm.wall_ids)
+                         if w.startswith(f"obstacle:{k}:")]
+                i = min(faces, key=lambda i: float(lm.wall_normal[i] @ u) * -1.0)
+            else:
+                i = lm.wall_ids.index(lid)
+            w = lm.walls[i]
+            var = (c.echo_sigma_m * float(cos_inc[0])) ** 2 + c.lines.min_sigma_m**2
+            m = Measurement(t, np.zeros(1), np.array([[var]]),
+                            EchoOnWall(w.normal_rad, w.distance_m, pb), lm.wall_ids[i],
+                            self._gate1)
+            made.append(m)
+            return [m]
+
+        res = self._history.insert(self.adapter, t, make, _TrackRebuilder(self._track))
+        self._count_reports(res.reports)
+        for rep in res.reports:
+            self._echo_health(t, rep.accepted)
+        return list(res.reports)
+
+    def _ranges_for(self, p: Ping) -> NDArray[np.float64]:
+        key = (p.n_samples, p.sample_period_ticks)
+        got = self._ranges_cache.get(key)
+        if got is None:
+            got = sample_ranges_m(p.n_samples, p.sample_period_ticks,
+                                  self.config.speed_of_sound_m_s)
+            self._ranges_cache[key] = got
+        return got
+
+    def _echo_health(self, t: int, accepted: bool) -> None:
+        """Lost when, over ``lost_after_s``, fewer than a fifth of the echoes the map explains
+        pass the gate."""
+        self._echo_window.append((t, accepted))
+        horizon = t - round(self.config.lost_after_s * NS)
+        while self._echo_window and self._echo_window[0][0] < horizon:
+            self._echo_window.popleft()
+        if self._good_ns is not None and t - self._good_ns < self.config.lost_after_s * NS:
+            return
+        n = len(self._echo_window)
+        if n >= 20 and sum(a for _, a in self._echo_window) < 0.2 * n:
+            self._declare_lost()
+        else:
+            self._good_ns = t
+
     # Sectors ---------------------------------------------------------------------------------
 
-    def _sector(self, scan: Scan) -> list[UpdateReport]:
+    def _sector(self, scan: Scan, now_ns: int) -> list[UpdateReport]:
+        """Extract, associate and apply one sector; ``now_ns`` is the time of the ping that
+        completed it (the sector's "end" reference: the estimator is already there)."""
         c = self.config
         self.counters.sectors += 1
         start = self._history.start_ns
         assert start is not None
-        t_ref = int(scan.t_ns[scan.n_pings // 2] if c.deskew_reference == "mid" else scan.t_ns[-1])
+        t_ref = int(scan.t_ns[scan.n_pings // 2]) if c.deskew_reference == "mid" else now_ns
         if t_ref < start:
-            t_ref = int(scan.t_ns[-1])
+            t_ref = now_ns
         need_fix = (not self.is_pf or c.pf_init == "fix") and (not self._fixed or self._lost)
         if need_fix:
             self._try_fix(None if not self._fixed else self._good_ns)
             return []
+        if self._echo_mode:
+            return []  # the echoes went in ping by ping
         try:
             deskew = self._track.deskew(scan.t_ns, t_ref)
             ext, echoes, sens = self._extract(scan, deskew, t_ref)
@@ -942,6 +1111,8 @@ class NavigationPipeline:
         c = self.config
         good: bool | None = None
         if self.is_pf and c.pf_sonar in ("echoes", "both"):
+            if not self._converged:
+                return  # a cloud still converging explains the scan badly by construction
             q = float(getattr(self.estimator, "echo_quality", math.nan))
             if math.isfinite(q):
                 good = q >= c.pf_lost_quality
@@ -975,9 +1146,10 @@ class NavigationPipeline:
                 self.estimator.global_init(
                     c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
                     heading_offset_rad=float(b.x[State.HDG_OFF]),
-                    heading_offset_sigma_rad=c.heading_offset_sigma_rad, others=b,
-                    t_ns=self.adapter.t_ns)
+                    heading_offset_sigma_rad=c.heading_offset_sigma_rad,
+                    others=self._pf_others(b), t_ns=self.adapter.t_ns)
                 self.counters.resets += 1
+                self._converged = False
                 self._history.begin(self.adapter)
                 self._lost = False
                 self._good_ns = self.adapter.t_ns
@@ -1001,13 +1173,16 @@ class NavigationPipeline:
             self.counters.absurd_velocity += 1
             if self._fixed or self.is_pf:
                 self._declare_lost()
-        fixed = self._fixed
+        fixed = self._fixed and not self._lost
         if self.is_pf:
-            fixed = max(b.std(State.X), b.std(State.Y)) < c.pf_fixed_sigma_m
-            if fixed and not self._fixed:
+            converged = max(b.std(State.X), b.std(State.Y)) < c.pf_fixed_sigma_m
+            if converged and not self._converged:
+                self._converged = True
                 self._fixed = True
-                self.first_fix_t_ns = t
-                self.counters.initialisations += 1
+                if self.first_fix_t_ns is None:
+                    self.first_fix_t_ns = t
+                    self.counters.initialisations += int(c.pf_init == "global")
+            fixed = converged
         self._last_output_ns = t
         out = StepOutput(t, b, tuple(self._pending), fixed)
         self._pending = []

@@ -1,0 +1,309 @@
+"""Navigation benchmark: Monte Carlo runs of the whole-vehicle scenarios, EKF and PF side by side.
+
+For every scenario (``navfilter.runtime.vehiclesim``: static, lawnmower, l-pool, rotated-map,
+kidnap) and seed, the run's events are simulated once and fed to both pipelines
+(:class:`navfilter.fusion.pipeline.NavigationPipeline` around an EKF and a particle filter). Per
+scenario and filter it prints, pooled over the seeds:
+
+- horizontal RMSE, p95 and max, and the yaw RMSE, after the first fix ("all") and in steady state
+  (``t ≥ --steady-s``);
+- mean NEES of the pose ``(x, y, ψ)`` (3 dof) and the share of evaluation times whose average over
+  the seeds lies in the χ² 95 % band for that many seeds (the band is printed);
+- RMSE / PCRLB: the steady-state RMSE over the bound's RMS position error at the same times
+  (:mod:`navfilter.fusion.pcrlb` along the true trajectory, the same sensors);
+- time to first fix (median and worst over the seeds), runs that never fixed, diverged runs
+  (final error > 1 m), resets; for the kidnap the time after the jump until the error stays below
+  0.3 m, in sonar turns;
+- runtime per run and the multiple of real time.
+
+Then the speeds: EKF predict+update steps per second, particle-filter update time at 2 000 and
+10 000 particles, and the whole pipeline on the simulated lawnmower with 5 000 particles as a
+multiple of real time (taken from the runs above).
+
+    .venv/bin/python bench/navigation.py --seeds 20 --workers 2
+    .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
+
+The motion-model noise below is a tuning of :class:`navfilter.core.motion.ImuMotionNoise` for
+the simulated autopilot (``imu.sim`` defaults): the state has no gyro-bias term, so the heading
+noise is raised to cover a ±0.2 °/s gyro bias between compass updates; the velocity damping is
+off (the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag);
+the accelerometer-bias walk is small (the simulated bias is constant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from navfilter.core.ekf import EkfEstimator
+from navfilter.core.likelihood import LikelihoodField
+from navfilter.core.measurement import Measurement, WallLine
+from navfilter.core.motion import ImuDrivenPlanar, ImuMotionNoise, MotionInput
+from navfilter.core.pf import ParticleEstimator
+from navfilter.core.state import DIM, Belief, State
+from navfilter.fusion.deskew import SectorCutter
+from navfilter.fusion.metrics import chi2_band, horizontal_errors, nees, recovery_time
+from navfilter.fusion.pcrlb import TruthSensors, pcrlb_along, scenario_steps
+from navfilter.fusion.pipeline import NavigationPipeline, PipelineConfig, RunResult
+from navfilter.runtime.vehiclesim import KIDNAP_AT_S, SimulatedRun, get_scenario, simulate_run
+from sonar.geometry import wrap_angle
+
+SCENARIOS = ("static", "lawnmower", "l-pool", "rotated-map", "kidnap")
+FILTERS = ("EKF", "PF")
+NS = 1_000_000_000
+EVAL_STEP_NS = 500_000_000
+POSE = [State.X, State.Y, State.YAW]
+
+
+def motion_noise() -> ImuMotionNoise:
+    """The motion model's noise for the simulated autopilot (module docstring)."""
+    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=2e-4,
+                          velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
+
+
+def ekf_pipeline(run: SimulatedRun) -> NavigationPipeline:
+    sc = run.scenario
+    cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad)
+    return NavigationPipeline.with_ekf(cfg, motion_noise())
+
+
+def pf_pipeline(run: SimulatedRun, n_particles: int = 5000) -> NavigationPipeline:
+    sc = run.scenario
+    cfg = PipelineConfig.for_particle_filter(sc.pool, mount=sc.mount,
+                                             map_heading_rad=sc.map_heading_rad)
+    return NavigationPipeline.with_particle_filter(
+        cfg, n_particles, np.random.default_rng(run.seed), motion_noise(),
+        range_m=sc.sonar.range_m)
+
+
+@dataclass
+class FilterRun:
+    """What one filter did on one seed, on the evaluation grid."""
+
+    t_ns: NDArray[np.int64]
+    err_m: NDArray[np.float64]
+    yaw_err_rad: NDArray[np.float64]
+    nees: NDArray[np.float64]
+    bound_m2: NDArray[np.float64]
+    first_fix_s: float | None
+    runtime_s: float
+    duration_s: float
+    resets: int
+    recovery_s: float | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+def _on_grid(res: RunResult, grid: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
+    """The latest fixed output at or before each grid time (NaN where there is none)."""
+    ok = res.fixed
+    t = res.t_ns[ok]
+    x, P = res.x[ok], res.P[ok]
+    idx = np.searchsorted(t, grid, side="right") - 1
+    have = idx >= 0
+    xs = np.full((len(grid), DIM), np.nan)
+    Ps = np.full((len(grid), DIM, DIM), np.nan)
+    xs[have], Ps[have] = x[idx[have]], P[idx[have]]
+    # An output older than 2 s is stale: the filter stopped reporting a fix.
+    stale = np.zeros(len(grid), dtype=bool)
+    stale[have] = grid[have] - t[idx[have]] > 2 * NS
+    xs[stale] = np.nan
+    return xs, Ps
+
+
+def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
+             bound: tuple[NDArray[np.int64], NDArray[np.float64]]) -> FilterRun:
+    grid = np.arange(run.t0_ns + EVAL_STEP_NS, run.t1_ns, EVAL_STEP_NS, dtype=np.int64)
+    truth = np.array([run.truth_xy_yaw(int(t)) for t in grid])
+    xs, Ps = _on_grid(res, grid)
+    err = horizontal_errors(xs[:, :2], truth[:, :2])
+    yaw_err = np.asarray(wrap_angle(xs[:, State.YAW] - truth[:, 2]))
+    e3 = np.column_stack([xs[:, :2] - truth[:, :2], yaw_err])
+    v = nees(e3, Ps[:, POSE][:, :, POSE], angular=(False, False, True))
+    v[~np.isfinite(err)] = np.nan
+    bt, bB = bound
+    bi = np.clip(np.searchsorted(bt, grid, side="right") - 1, 0, len(bt) - 1)
+    bound_m2 = bB[bi, 0, 0] + bB[bi, 1, 1]
+    ff = None if res.first_fix_t_ns is None else (res.first_fix_t_ns - run.t0_ns) / NS
+    rec = None
+    if run.truth.jumps_ns:
+        rec = recovery_time(grid, np.where(np.isfinite(err), err, np.inf), 0.3,
+                            int(run.truth.jumps_ns[0]))
+    return FilterRun(grid, err, yaw_err, v, bound_m2, ff, runtime_s,
+                     (run.t1_ns - run.t0_ns) / NS, int(res.counters.get("resets", 0)), rec,
+                     res.counters)
+
+
+def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    sc = run.scenario
+    cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad)
+    cut = SectorCutter(cfg.sector_grad, min_pings=3)
+    sectors = [(s.t_ns, s.angle_grad) for p in run.pings for s in cut.feed(p)]
+    sens = TruthSensors(sc.pool, sc.mount, sc.sonar.range_m, sc.map_heading_rad,
+                        sc.compass_offset_rad, compass_period_s=cfg.compass_period_s,
+                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=cfg.wall_sigma_m,
+                        wall_sigma_rad=cfg.wall_sigma_rad)
+    b0 = np.diag([4.0, 4.0, 0.01, 0.09, 0.09, 0.01, 0.0025, 0.0025, 4.0])
+    tr = pcrlb_along(b0, ImuDrivenPlanar(motion_noise()),
+                     scenario_steps(run.truth, sens, run.t0_ns, run.t1_ns, sectors), run.t0_ns)
+    return tr.t_ns, tr.B
+
+
+def one_seed(job: tuple[str, int, float | None]) -> dict[str, FilterRun]:
+    """Simulate one scenario for one seed and run both filters on the same events."""
+    name, seed, duration = job
+    run = simulate_run(name, seed, duration_s=duration)
+    bound = scenario_bound(run)
+    out: dict[str, FilterRun] = {}
+    for label, make in (("EKF", ekf_pipeline), ("PF", pf_pipeline)):
+        pl = make(run)
+        t0 = time.perf_counter()
+        res = pl.run(run.events)
+        out[label] = evaluate(run, res, time.perf_counter() - t0, bound)
+    return out
+
+
+def _fmt(v: float | None, spec: str = ".3f") -> str:
+    return "—" if v is None or not math.isfinite(v) else format(v, spec)
+
+
+def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> None:
+    err = np.concatenate([r.err_m for r in runs])
+    yaw = np.concatenate([r.yaw_err_rad for r in runs])
+    t = np.concatenate([r.t_ns for r in runs])
+    ok = np.isfinite(err)
+    st = ok & (t >= steady_s * NS)
+    if name == "kidnap":  # steady state after the recovery window
+        st &= (t < KIDNAP_AT_S * NS) | (t >= (KIDNAP_AT_S + 25) * NS)
+
+    def rms(a: NDArray[np.float64]) -> float:
+        return math.sqrt(float(np.mean(a**2))) if len(a) else math.nan
+
+    def p95(a: NDArray[np.float64]) -> float:
+        return float(np.percentile(a, 95)) if len(a) else math.nan
+
+    bound = np.concatenate([r.bound_m2 for r in runs])
+    ratio = rms(err[st]) / math.sqrt(float(np.mean(bound[st]))) if st.any() else math.nan
+    # NEES: per evaluation time, the mean over the seeds with a value there.
+    V = np.array([r.nees for r in runs])
+    finite = np.isfinite(V)
+    n_runs = len(runs)
+    lo, hi = chi2_band(3, n_runs)
+    cnt = finite.sum(axis=0)
+    mean_t = np.where(cnt > 0, np.where(finite, V, 0).sum(axis=0) / np.maximum(cnt, 1), np.nan)
+    steady_cols = (runs[0].t_ns >= steady_s * NS) & (cnt == n_runs)
+    inside = float(np.mean((mean_t[steady_cols] >= lo) & (mean_t[steady_cols] <= hi))) if (
+        steady_cols.any()) else math.nan
+    nees_mean = float(np.mean(V[:, steady_cols])) if steady_cols.any() else math.nan
+    ffs = [r.first_fix_s for r in runs if r.first_fix_s is not None]
+    never = sum(r.first_fix_s is None for r in runs)
+    diverged = sum(1 for r in runs if not (np.isfinite(r.err_m[-1]) and r.err_m[-1] < 1.0))
+    resets = sum(r.resets for r in runs)
+    rt = statistics.mean(r.runtime_s for r in runs)
+    dur = runs[0].duration_s
+    line = (f"{name:12s} {label:3s} all: RMSE {_fmt(rms(err[ok]))} p95 {_fmt(p95(err[ok]))} "
+            f"max {_fmt(float(err[ok].max()) if ok.any() else None)} yaw "
+            f"{_fmt(math.degrees(rms(yaw[ok])), '.2f')}° | steady: RMSE {_fmt(rms(err[st]))} "
+            f"p95 {_fmt(p95(err[st]))} yaw {_fmt(math.degrees(rms(yaw[st])), '.2f')}° | NEES "
+            f"{_fmt(nees_mean, '.2f')} band [{lo:.2f}, {hi:.2f}] in {_fmt(inside * 100, '.0f')}% "
+            f"| RMSE/PCRLB {_fmt(ratio, '.2f')} | fix {_fmt(statistics.median(ffs) if ffs else None, '.1f')}"
+            f"/{_fmt(max(ffs) if ffs else None, '.1f')} s never {never} | diverged {diverged} "
+            f"resets {resets} | {rt:.1f} s/run ({dur / rt:.0f}× real time)")
+    print(line)
+    if name == "kidnap":
+        turn_s = get_scenario("kidnap").turn_period_s
+        recs = [r.recovery_s for r in runs]
+        got = [x for x in recs if x is not None]
+        print(f"{'':12s} {label:3s} kidnap recovery (error < 0.3 m for good): median "
+              f"{_fmt(statistics.median(got) / turn_s if got else None, '.2f')} turns, worst "
+              f"{_fmt(max(got) / turn_s if got else None, '.2f')} turns, within 2 turns "
+              f"{sum(1 for x in got if x <= 2 * turn_s)}/{len(recs)}, never {len(recs) - len(got)}")
+
+
+def ekf_steps_per_s(n: int = 20000) -> float:
+    """EKF predict (50 Hz step) + one wall update, repeated."""
+    x = np.zeros(DIM)
+    x[[State.X, State.Y]] = [21.0, 3.0]
+    P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
+    est = EkfEstimator(ImuDrivenPlanar(motion_noise()), Belief(0, x, P))
+    wall = WallLine(-math.pi / 2, 0.0)  # y = 0 seen from inside: d = y
+    u = MotionInput(np.array([0.01, 0.0]), 0.001)
+    R = np.diag([0.015**2, math.radians(0.8) ** 2])
+    t0 = time.perf_counter()
+    for k in range(1, n + 1):
+        est.predict(u, k * 20_000_000)
+        est.update(Measurement(k * 20_000_000, np.array([3.0, -math.pi / 2]), R, wall, "w",
+                               math.inf))
+    return n / (time.perf_counter() - t0)
+
+
+def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tuple[float, float]:
+    """Median PF ``update_echoes`` and ``predict`` time (ms) on a converged cloud."""
+    pool = get_scenario("lawnmower").pool
+    fld = LikelihoodField(pool, max_range_m=15.0, tempering_k=2.0)
+    x = np.zeros(DIM)
+    x[[State.X, State.Y]] = [12.0, 3.5]
+    P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
+    pf = ParticleEstimator(ImuDrivenPlanar(motion_noise()), n_particles,
+                           np.random.default_rng(1), fld, belief=Belief(0, x, P))
+    b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
+    r, _, _ = pool.raycast(x[:2], b, 15.0)
+    ok = np.isfinite(r)
+    pts = np.c_[r[ok] * np.cos(b[ok]), r[ok] * np.sin(b[ok])]
+    up, pr = [], []
+    u = MotionInput(np.zeros(2), 0.0)
+    for k in range(1, repeats + 1):
+        t0 = time.perf_counter()
+        pf.predict(u, k * 250_000_000)
+        t1 = time.perf_counter()
+        pf.update_echoes(pts, k * 250_000_000)
+        up.append(time.perf_counter() - t1)
+        pr.append(t1 - t0)
+    return 1e3 * statistics.median(up), 1e3 * statistics.median(pr)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
+    ap.add_argument("--duration-s", type=float, default=None,
+                    help="override every scenario's duration (s)")
+    ap.add_argument("--steady-s", type=float, default=30.0,
+                    help="steady-state figures from this time on (s)")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    jobs = [(name, seed, args.duration_s) for name in args.scenarios for seed in range(args.seeds)]
+    results: dict[str, dict[str, list[FilterRun]]] = {n: {f: [] for f in FILTERS}
+                                                      for n in args.scenarios}
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for (name, _seed, _d), out in zip(jobs, pool.map(one_seed, jobs), strict=True):
+            for f in FILTERS:
+                results[name][f].append(out[f])
+    print(f"{args.seeds} seeds per scenario; steady state from {args.steady_s:g} s; evaluation "
+          f"every {EVAL_STEP_NS / NS:g} s after the first fix")
+    for name in args.scenarios:
+        for f in FILTERS:
+            summarise(name, f, results[name][f], args.steady_s)
+    print()
+    print(f"EKF predict+update steps/s: {ekf_steps_per_s():,.0f}")
+    for n in (2000, 10000):
+        up, pr = pf_update_ms(n)
+        print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms, predict {pr:.2f} ms")
+    if "lawnmower" in results:
+        pf_runs = results["lawnmower"]["PF"]
+        rt = statistics.mean(r.runtime_s for r in pf_runs)
+        print(f"whole pipeline, lawnmower, PF 5000 particles: {pf_runs[0].duration_s / rt:.0f}× "
+              f"real time ({rt:.2f} s per {pf_runs[0].duration_s:.0f} s run); EKF "
+              f"{pf_runs[0].duration_s / statistics.mean(r.runtime_s for r in results['lawnmower']['EKF']):.0f}×")
+    print(f"total {time.perf_counter() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
