@@ -79,7 +79,8 @@ def test_field_distance_matches_exact_segment_distance(pool: PoolMap) -> None:
     exact = segment_distance_m(p, pool.segments_m).min(axis=1)
     err = np.abs(f.distance_m(p) - exact)
     assert err.max() <= f.resolution_m  # the bound of the brief
-    assert err.max() < 0.3 * f.resolution_m  # measured: signed distance + bilinear is better
+    # Measured: at most ~0.4 h, at vertices (the distance is a cone there, bilinear rounds it).
+    assert err.max() < 0.5 * f.resolution_m
     near = exact < 0.3  # where echoes lie: within a few mm (exact on axis-aligned walls)
     assert np.quantile(err[near], 0.99) < 0.005
 

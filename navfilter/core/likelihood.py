@@ -39,7 +39,8 @@ A rasterised map with ``scipy.ndimage.distance_transform_edt`` was measured as t
 half a cell (walls snapped to nodes): 99th percentile error within 0.3 m of the walls 25 mm, max
 28–33 mm. The exact node distances take 40–75 ms to build for the 25 × 7 m pool (once, at
 start-up) and, interpolated, are within 0.1 mm (rectangle) and 1.1 mm (L-shaped pool) at the
-99th percentile near the walls, 11–21 mm at worst (at corners, where the distance has a kink).
+99th percentile near the walls, 11–21 mm at worst (at vertices, where the distance is a cone
+that bilinear interpolation rounds off).
 
 Cost
 ----
