@@ -21,8 +21,8 @@ from navfilter.fusion.features import DeskewedWall, EchoOnWall
 from sonar.geometry import SonarMount, range_settings
 from sonar.lines import LineConfig, extract_features, fit_line_tls
 from sonar.ping import Ping
-from sonar.scan import Scan
 from sonar.poolmap import PoolMap
+from sonar.scan import Scan
 from sonar.sim import SonarSimConfig, SonarSimulator, VehiclePose
 
 MS = 1_000_000

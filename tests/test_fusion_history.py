@@ -85,7 +85,7 @@ def run_delayed(measurement_at: int, n: int = 200, snapshot_period_ns: int = 0) 
         h.step(ad, us[k - 1], t, [compass(t)] if k % 10 == 0 else [])
         if k == measurement_at + 50:  # one second late
             m = wall_measurement(20 * MS * measurement_at - 10 * MS)
-            res = h.insert(ad, m.t_ns, lambda _ad: [m])
+            res = h.insert(ad, m.t_ns, lambda _ad, m=m: [m])
             assert not res.late and res.replayed >= 50 and res.reports[0].accepted
     return ad.belief()
 

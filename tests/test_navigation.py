@@ -1,0 +1,265 @@
+"""The navigation pipeline end to end on simulated vehicles: EKF and particle filter with the same
+accuracy bounds, outliers rejected by the gate, the symmetric pool resolved by the heading prior,
+a delayed measurement applied by rewinding equals one on time, bad input counted and survived.
+
+Every run is a fixed seed of ``navfilter.runtime.vehiclesim`` (deterministic). The bounds are
+about twice what the runs reach, so that they catch a regression without being tuned to one
+seed's noise; the Monte Carlo figures are in ``bench/navigation.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from imu.decode import AttitudeSample, DepthSample, ImuSample
+from navfilter.core.measurement import Measurement, WallLine
+from navfilter.core.motion import ImuMotionNoise
+from navfilter.core.state import State, is_symmetric_pd
+from navfilter.fusion.metrics import error_stats
+from navfilter.fusion.pipeline import NavigationPipeline, PipelineConfig, RunResult
+from navfilter.runtime.vehiclesim import (
+    POOL_25X7,
+    SimulatedRun,
+    get_scenario,
+    simulate_run,
+)
+from sonar.ping import Ping
+from sonar.poolmap import PoolMap
+
+NS = 1_000_000_000
+NOISE = ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=2e-4,
+                       velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
+"""The motion noise of bench/navigation.py (its docstring says why)."""
+
+
+@lru_cache(maxsize=4)
+def static_run(seed: int = 0, duration_s: float = 30.0) -> SimulatedRun:
+    return simulate_run("static", seed, duration_s=duration_s)
+
+
+def make(kind: str, run: SimulatedRun, pool: PoolMap | None = None) -> NavigationPipeline:
+    sc = run.scenario
+    p = sc.pool if pool is None else pool
+    if kind == "pf":
+        cfg = PipelineConfig.for_particle_filter(p, mount=sc.mount,
+                                                 map_heading_rad=sc.map_heading_rad)
+        return NavigationPipeline.with_particle_filter(cfg, 5000, np.random.default_rng(run.seed),
+                                                       NOISE, range_m=sc.sonar.range_m)
+    mode = "echoes" if kind == "ekf-echoes" else "walls"
+    cfg = PipelineConfig(p, mount=sc.mount, map_heading_rad=sc.map_heading_rad, ekf_sonar=mode,
+                         echo_stride=3, echo_sigma_m=0.06)
+    return NavigationPipeline.with_ekf(cfg, NOISE)
+
+
+def accuracy(run: SimulatedRun, res: RunResult, from_s: float) -> tuple[float, float, float]:
+    """(RMSE, max error, yaw RMSE in degrees) of the fixed outputs from ``from_s`` on."""
+    sel = res.fixed & (res.t_ns >= from_s * NS)
+    truth = np.array([run.truth_xy_yaw(int(t)) for t in res.t_ns[sel]]).reshape(-1, 3)
+    s = error_stats(res.x[sel, :2], truth[:, :2], res.x[sel, State.YAW], truth[:, 2])
+    assert s.n > 10, f"only {s.n} fixed outputs after {from_s} s"
+    return s.rmse_m, s.max_m, math.degrees(s.yaw_rmse_rad)
+
+
+def assert_sane(res: RunResult) -> None:
+    """Every output finite with a symmetric positive-definite covariance."""
+    assert res.n > 0
+    assert np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.P))
+    for k in range(0, res.n, max(1, res.n // 200)):
+        assert is_symmetric_pd(res.P[k]), f"output {k} at {res.t_ns[k]} ns: P not SPD"
+
+
+# ------------------------------------------------------------------------------------------
+# Accuracy: the same bounds for every filter
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ekf-echoes", "pf"])
+def test_static_accuracy_same_bounds(kind: str) -> None:
+    """30 s at the paper's pose (21, 3): fixed within 6 s, then from 15 s on RMSE < 0.25 m,
+    max < 0.6 m, yaw RMSE < 1.5° (the runs reach 0.05–0.2 m and 0.1–1°)."""
+    run = static_run()
+    res = make(kind, run).run(run.events)
+    assert_sane(res)
+    assert res.first_fix_t_ns is not None and res.first_fix_t_ns < 6 * NS
+    rmse, worst, yaw = accuracy(run, res, 15.0)
+    assert rmse < 0.25 and worst < 0.6 and yaw < 1.5, (kind, rmse, worst, yaw)
+    assert res.counters["resets"] == 0 and res.counters["invalid_belief"] == 0
+
+
+# ------------------------------------------------------------------------------------------
+# Outliers
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ekf-echoes"])
+def test_unmapped_wall_and_multipath_ghosts_are_rejected(kind: str) -> None:
+    """The simulated pool has a 1.5 m panel 2.5 m from the vehicle that the map does not have
+    (a false wall), and the simulator's multipath ghosts are on: the gates keep them out
+    (counted) and the accuracy bound still holds.
+
+    The particle filter is not in this test: it has no gate on echoes (its likelihood field's
+    uniform term is its only defence) and with this panel it loses its heading (measured: yaw
+    errors of 15–30° and the cloud leaving the pool on seeds 0–2), a known limitation."""
+    panel = np.array([[[22.0, 5.5], [23.5, 5.5]]])
+    sim_pool = PoolMap(POOL_25X7.polygon_m, panel)
+    sc = dataclasses.replace(get_scenario("static"), pool=sim_pool, name="static-panel")
+    run = simulate_run(sc, 1, duration_s=30.0)
+    res = make(kind, run, pool=POOL_25X7).run(run.events)
+    assert_sane(res)
+    rmse, worst, yaw = accuracy(run, res, 15.0)
+    assert rmse < 0.25 and worst < 0.6 and yaw < 1.5, (kind, rmse, worst, yaw)
+    c = res.counters
+    assert c["features_rejected"] + c["updates_rejected"] > 0
+    assert all(r.accepted for r in res.reports if r.landmark_id == "compass")
+
+
+def test_ghost_wall_measurement_rejected_by_the_gate() -> None:
+    """A wall measurement 1 m off the map (an outlier that passed association) is rejected by the
+    estimator's NIS gate through the pipeline; a consistent one at the same time is accepted."""
+    run = static_run()
+    pl = make("ekf", run)
+    events = [e for e in run.events if e.t_ns < 12 * NS]
+    for e in events:
+        pl.step(e)
+    pl.flush()
+    b = pl.belief()
+    assert b is not None and pl.fixed
+    wall = WallLine.from_segment(POOL_25X7.walls[0].p0, POOL_25X7.walls[0].p1)
+    t = events[-1].t_ns + 1
+    R = np.diag([0.02**2, math.radians(1.0) ** 2])
+    good = Measurement(t, wall.h(b.x), R, wall, "wall:0", 11.6)
+    ghost = Measurement(t + 1, wall.h(b.x) + np.array([1.0, 0.0]), R, wall, "wall:0", 11.6)
+    outs = pl.step(ghost) + pl.step(good) + pl.flush()
+    reports = [r for o in outs for r in o.reports if r.landmark_id == "wall:0"]
+    assert [r.accepted for r in sorted(reports, key=lambda r: r.t_ns)] == [True, False]
+    assert pl.counters.updates_rejected >= 1
+
+
+# ------------------------------------------------------------------------------------------
+# The rectangle's 180° twin
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_symmetric_pool_resolved_by_the_heading_prior(flip: bool) -> None:
+    """At (21, 3, 0°) the rectangle looks exactly as at its twin (4, 4, 180°). With the compass
+    the pipeline fixes on the truth; with a compass that is 180° off it fixes on the twin: the
+    choice is the heading prior's, never a silent flip."""
+    sc = get_scenario("static")
+    if flip:
+        sc = dataclasses.replace(sc, compass_offset_rad=math.pi + math.radians(3.0))
+    run = simulate_run(sc, 2, duration_s=12.0)
+    res = make("ekf", run).run(run.events)
+    assert res.first_fix_t_ns is not None
+    k = int(np.flatnonzero(res.fixed)[-1])
+    x = res.x[k]
+    want = (4.0, 4.0, math.pi) if flip else (21.0, 3.0, 0.0)
+    assert math.hypot(x[0] - want[0], x[1] - want[1]) < 0.5
+    assert abs(math.remainder(x[State.YAW] - want[2], 2 * math.pi)) < math.radians(3)
+
+
+# ------------------------------------------------------------------------------------------
+# Delayed measurements
+# ------------------------------------------------------------------------------------------
+
+
+def test_delayed_measurement_by_rewind_equals_on_time_to_1e9() -> None:
+    """The autopilot streams of 12 s plus one wall measurement at 6 s: given on time, or 1.5 s
+    late (applied by rewinding the history and replaying the stored inputs), the estimates after
+    its arrival agree to 1e-9. (No pings: their processing after 6 s would itself use the
+    estimate, which legitimately differs until the late measurement arrives.)"""
+    run = static_run()
+    events = [e for e in run.events if not isinstance(e, Ping) and e.t_ns < 12 * NS]
+    wall = WallLine.from_segment(POOL_25X7.walls[0].p0, POOL_25X7.walls[0].p1)
+    t_m = 6 * NS + 12345
+    m = Measurement(t_m, np.array([3.0, -math.pi / 2]), np.diag([0.05**2, 0.01**2]), wall,
+                    "wall:0", math.inf)
+
+    def run_with(insert_at_ns: int) -> RunResult:
+        ev = sorted(events, key=lambda e: e.t_ns)
+        k = next(i for i, e in enumerate(ev) if e.t_ns > insert_at_ns)
+        return make("ekf", run).run(ev[:k] + [m] + ev[k:])
+
+    on_time = run_with(t_m)
+    late = run_with(t_m + 1_500_000_000)
+    assert late.counters["late_applied"] == 1 and on_time.counters["late_applied"] == 0
+    sel_a = on_time.t_ns > t_m + 1_600_000_000
+    sel_b = late.t_ns > t_m + 1_600_000_000
+    np.testing.assert_array_equal(on_time.t_ns[sel_a], late.t_ns[sel_b])
+    np.testing.assert_allclose(late.x[sel_b], on_time.x[sel_a], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(late.P[sel_b], on_time.P[sel_a], rtol=0, atol=1e-9)
+    # The measurement moved the estimate: without it the result differs.
+    none = make("ekf", run).run(events)
+    assert np.max(np.abs(none.x[-1] - on_time.x[-1])) > 1e-3
+
+
+# ------------------------------------------------------------------------------------------
+# Bad input
+# ------------------------------------------------------------------------------------------
+
+
+def corrupt(run: SimulatedRun) -> list[object]:
+    """The run's events with NaN fields, time going backwards, a 3 s IMU gap, a turn with no
+    walls (all pings blank for 11 s), absurd accelerations and junk objects."""
+    out: list[object] = []
+    for e in run.events:
+        t = e.t_ns
+        if isinstance(e, ImuSample) and 14 * NS <= t < 17 * NS:
+            continue  # the IMU gap
+        if isinstance(e, Ping) and 30 * NS <= t < 41 * NS:
+            e = dataclasses.replace(e, intensities=np.zeros_like(e.intensities))
+        out.append(e)
+        if isinstance(e, ImuSample) and t % 97 == 0:
+            out.append(ImuSample(t + 1, np.array([np.nan, 0.0, -9.8]), np.zeros(3)))
+        if isinstance(e, AttitudeSample) and t % 89 == 0:
+            out.append(dataclasses.replace(e, t_ns=t + 1, yaw_rad=float("nan")))
+            out.append(dataclasses.replace(e, t_ns=t - 2 * NS))  # 2 s in the past
+        if isinstance(e, ImuSample) and t % 113 == 0:
+            out.append(ImuSample(t + 2, np.array([500.0, 0.0, -9.8]), np.zeros(3)))
+            out.append(dataclasses.replace(e, t_ns=t - 2 * NS))  # an input 2 s late: dropped
+        if isinstance(e, DepthSample) and t % 7 == 0:
+            out.append(DepthSample(t + 1, float("inf")))
+    out += [object(), "junk", None]
+    return out
+
+
+@pytest.mark.parametrize("kind", ["ekf", "pf"])
+def test_bad_input_counted_and_survived(kind: str) -> None:
+    run = static_run(3, duration_s=55.0)
+    pl = make(kind, run)
+    res = pl.run(corrupt(run))
+    assert_sane(res)
+    c = res.counters
+    assert c["nonfinite"] > 10 and c["unknown"] == 3 and c["late"] > 0
+    assert c["absurd_input"] > 0 and c["input_gaps"] >= 1
+    assert c["invalid_belief"] == 0
+    # Still on the truth at the end (after the blank turn and the gap).
+    rmse, worst, _ = accuracy(run, res, 45.0)
+    assert rmse < 0.3 and worst < 0.8, (kind, rmse, worst)
+
+
+def test_time_jump_dropped_then_accepted() -> None:
+    """One event an hour ahead is dropped (a bad clock); a stream that really moves on is
+    accepted after time_jump_accept events and the pipeline restarts (counted)."""
+    run = static_run()
+    events = [e for e in run.events if e.t_ns < 8 * NS]
+    pl = make("ekf", run)
+    for e in events:
+        pl.step(e)
+    hour = 3600 * NS
+    bad = dataclasses.replace(next(e for e in events if isinstance(e, DepthSample)),
+                              t_ns=events[-1].t_ns + hour)
+    assert pl.step(bad) == [] and pl.counters.time_jumps == 1
+    later = [dataclasses.replace(e, t_ns=e.t_ns + hour) for e in events
+             if not isinstance(e, Ping)][:200]
+    for e in later:
+        pl.step(e)
+    assert pl.counters.time_jumps == pl.config.time_jump_accept - 1  # the last one is taken
+    assert pl.started and pl.belief() is not None
+    b = pl.belief()
+    assert b is not None and b.t_ns > hour
