@@ -199,6 +199,8 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
     def p95(a: NDArray[np.float64]) -> float:
         return float(np.percentile(a, 95)) if len(a) else math.nan
 
+    avail = float(np.mean(np.isfinite(err[t >= steady_s * NS]))) if (t >= steady_s * NS).any() \
+        else math.nan
     bound = np.concatenate([r.bound_m2 for r in runs])
     ratio = rms(err[st]) / math.sqrt(float(np.mean(bound[st]))) if st.any() else math.nan
     # NEES: per evaluation time, the mean over the seeds with a value there.
@@ -214,7 +216,9 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
     nees_mean = float(np.mean(V[:, steady_cols])) if steady_cols.any() else math.nan
     ffs = [r.first_fix_s for r in runs if r.first_fix_s is not None]
     never = sum(r.first_fix_s is None for r in runs)
-    diverged = sum(1 for r in runs if not (np.isfinite(r.err_m[-1]) and r.err_m[-1] < 1.0))
+    # Diverged: a fix at the end that is more than 1 m off (no fix at the end is counted apart).
+    diverged = sum(1 for r in runs if np.isfinite(r.err_m[-1]) and r.err_m[-1] >= 1.0)
+    unfixed_end = sum(1 for r in runs if not np.isfinite(r.err_m[-1]))
     resets = sum(r.resets for r in runs)
     rt = statistics.mean(r.runtime_s for r in runs)
     dur = runs[0].duration_s
@@ -224,7 +228,8 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
             f"p95 {_fmt(p95(err[st]))} yaw {_fmt(math.degrees(rms(yaw[st])), '.2f')}° | NEES "
             f"{_fmt(nees_mean, '.2f')} band [{lo:.2f}, {hi:.2f}] in {_fmt(inside * 100, '.0f')}% "
             f"| RMSE/PCRLB {_fmt(ratio, '.2f')} | fix {_fmt(statistics.median(ffs) if ffs else None, '.1f')}"
-            f"/{_fmt(max(ffs) if ffs else None, '.1f')} s never {never} | diverged {diverged} "
+            f"/{_fmt(max(ffs) if ffs else None, '.1f')} s never {never} | fixed "
+            f"{_fmt(avail * 100, '.0f')}% of steady time, no fix at end {unfixed_end} | diverged {diverged} "
             f"resets {resets} | {rt:.1f} s/run ({dur / rt:.0f}× real time)")
     print(line)
     if name == "kidnap":

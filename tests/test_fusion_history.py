@@ -146,7 +146,9 @@ def test_replace_at_replays_later_entries() -> None:
         h.step(ad, MotionInput(np.array([0.1, 0.0]), 0.0), 20 * MS * k, [])
     b = belief0()
     new = Belief(20 * MS * 25, b.x + np.r_[1.0, np.zeros(DIM - 1)], b.P)
-    n = h.replace_at(ad, new.t_ns, lambda: ad.set_belief(new))
+    seen: list[int] = []
+    n = h.replace_at(ad, new.t_ns, lambda a: (seen.append(a.t_ns), a.set_belief(new)))
+    assert seen == [new.t_ns]  # set_state sees the estimator at the fix's time
     assert n == 25 and ad.t_ns == 20 * MS * 50
     assert h.start_ns == new.t_ns
-    assert h.replace_at(ad, 10**15, lambda: None) == -1
+    assert h.replace_at(ad, 10**15, lambda a: None) == -1

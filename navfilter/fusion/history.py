@@ -305,16 +305,33 @@ class History:
         return ReplayResult(tuple(reports), replayed)
 
     def replace_at(
-        self, est: EstimatorAdapter, t_ns: int, set_state: Callable[[], None],
+        self, est: EstimatorAdapter, t_ns: int, set_state: Callable[[Any], None],
         on_replay: Callable[[HistoryEntry], None] | None = None,
     ) -> int:
         """Replace the estimator's state at ``t_ns`` (an initialisation from a fix that refers to
-        ``t_ns``) and replay the later entries; earlier entries are dropped. Returns the entries
-        replayed, or −1 when ``t_ns`` is outside the history (nothing done)."""
+        ``t_ns``) and replay the later entries; earlier entries are dropped.
+
+        ``set_state(est)`` is called with the estimator brought to ``t_ns`` (restored and
+        replayed up to it), so it can keep what the fix does not give (the velocity a vague
+        start dead-reckoned). Returns the entries replayed, or −1 when ``t_ns`` is outside the
+        history (nothing done).
+        """
         if not self.entries or not self.entries[0].t_ns <= t_ns <= self.entries[-1].t_ns:
             return -1
+        t = np.fromiter((e.t_ns for e in self.entries), dtype=np.int64, count=len(self.entries))
+        j = int(np.searchsorted(t, t_ns, side="right")) - 1
+        s = j
+        while self.entries[s].snapshot is None:
+            s -= 1
+        est.restore(self.entries[s].snapshot)
+        for e in self.entries[s + 1 : j + 1]:
+            est.predict(e.u_in, e.t_ns)
+            for mm in e.measurements:
+                est.update(mm)
+        if t[j] < t_ns:
+            est.predict(self.entries[j + 1].u_in, t_ns)
         later = [e for e in self.entries if e.t_ns > t_ns]
-        set_state()
+        set_state(est)
         self.entries = []
         self._last_snapshot_t = None
         self.begin(est)

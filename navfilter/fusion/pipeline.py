@@ -31,15 +31,28 @@ Per event (in order)
 3. The estimator predicts to the event's time with the mean input since the last history entry and
    applies the measurements; a history entry is recorded (every event for the EKF; every
    ``predict_period_s`` or at a measurement for the particle filter, whose predict is costly).
-4. Pings go to a :class:`~navfilter.fusion.deskew.SectorCutter`; each completed sector is
-   de-skewed with the estimator's own pose track relative to its reference time (the middle ping,
-   or the last one: ``deskew_reference``), the extractor runs ("robust":
-   :func:`sonar.lines.extract_features`; "paper": :func:`sonar.paper.paper_features` on the
-   de-skewed points), the features are stamped with the reference time and associated to the map
-   (:func:`navfilter.core.association.associate`, chi-square gates and joint compatibility)
-   *inside* the history's rewind, against the belief at that time; the particle filter gets the
-   de-skewed per-beam echoes (:class:`~navfilter.fusion.estimators.EchoPoints`) instead of, or
-   besides, the walls (``pf_sonar``).
+4. Pings go to a :class:`~navfilter.fusion.deskew.SectorCutter` (non-overlapping sectors of
+   ``sector_grad``, cut at fixed head angles). Three ways to use them:
+
+   * EKF, ``ekf_sonar = "walls"`` (the extractor path): each sector is de-skewed with the
+     estimator's own pose track relative to its middle ping (``deskew_reference``), the extractor
+     runs ("robust": :func:`sonar.lines.extract_features`; "paper":
+     :func:`sonar.paper.paper_features` on the de-skewed points); robust walls are refitted on
+     their inliers below ``max_incidence_rad`` (grazing echoes are short), stamped with the
+     reference time and associated to the map (:func:`navfilter.core.association.associate`,
+     chi-square gates and joint compatibility) *inside* the history's rewind, against the belief
+     at that time. Each wall is a :class:`~navfilter.fusion.features.DeskewedWall`: its
+     sensitivity to the de-skew's velocity is part of the model, so the update corrects the
+     velocity too and the gate allows for its uncertainty.
+   * EKF, ``ekf_sonar = "echoes"``: every ``echo_stride``-th ping's first strong return
+     (:func:`sonar.lines.detect_ping`) is matched to the wall the map predicts along its beam
+     (ray cast from the predicted pose; the range must agree within ``echo_gate_m`` plus 3σ of
+     the position along the beam) and applied at the ping's own time as an
+     :class:`~navfilter.fusion.features.EchoOnWall` (nothing to de-skew). Sectors then serve the
+     single-shot fixes only.
+   * Particle filter: the de-skewed per-beam echoes of each (small) sector, at the completing
+     ping's time (:class:`~navfilter.fusion.estimators.EchoPoints`), instead of or besides the
+     walls (``pf_sonar``).
 
 Initialisation and re-initialisation
 ------------------------------------
@@ -144,7 +157,21 @@ Event = AttitudeSample | ImuSample | DepthSample | Ping | Measurement
 class PipelineConfig:
     """Settings of :class:`NavigationPipeline` (module docstring; units in the names).
 
-    The defaults suit an EKF; :meth:`for_particle_filter` gives the particle filter's.
+    The defaults suit an EKF with the scenarios' Ping360 set-up (15 m range, 2 grad steps: hence
+    ``LineConfig(max_gap_m=1.5, min_inliers=10)``, whose 0.6 m default gap splits walls seen at
+    10 m with one missed ping); :meth:`for_particle_filter` gives the particle filter's.
+
+    Groups (see the module docstring for how each is used): the map and the sonar's mount and
+    extractor settings; sectors and de-skew (``sector_grad``, ``deskew_reference``,
+    ``max_incidence_rad``, ``min_refit_points``, the noise floors ``wall_sigma_m``,
+    ``wall_sigma_rad``, ``corner_sigma_m`` added to the extractor's covariances); single-shot fixes
+    (``fix_window_grad`` of pings, at least ``fix_min_grad``, covariance floors ``fix_sigma_m``,
+    ``fix_sigma_rad`` and, before the first fix, the blur of a vehicle moving up to
+    ``fix_speed_mps`` during the window); the autopilot measurements (periods, ``σ``,
+    ``heading_offset_sigma_rad`` the prior on the compass offset); time handling (reorder window,
+    history and pose-track lengths, input hold, predict/snapshot/output periods, time jumps);
+    plausibility and health (input and speed limits, when the pipeline is lost); the EKF's echo
+    mode and the particle filter's options.
     """
 
     pool: PoolMap
@@ -190,7 +217,7 @@ class PipelineConfig:
     # Plausibility and health.
     max_accel_mps2: float = 20.0
     max_yaw_rate_rad_s: float = 5.0
-    max_speed_mps: float = 3.0
+    max_speed_mps: float = 1.5
     lost_after_s: float = 6.0
     lost_nis_per_dof: float = 6.0
     # EKF sonar updates: "walls" (sector walls, velocity-coupled) or "echoes" (each ping's echo
@@ -203,6 +230,7 @@ class PipelineConfig:
     pf_sonar: Literal["echoes", "walls", "both"] = "echoes"
     pf_init: Literal["global", "fix"] = "global"
     pf_fixed_sigma_m: float = 0.3
+    pf_unfixed_sigma_m: float = 0.6
     pf_lost_quality: float = 0.3
     pf_velocity_sigma_mps: float = 0.05
 
@@ -210,7 +238,8 @@ class PipelineConfig:
         positive = ("compass_period_s", "compass_sigma_rad", "depth_sigma_m", "history_s",
                     "track_s", "max_input_hold_s", "max_time_jump_s", "max_accel_mps2",
                     "max_yaw_rate_rad_s", "max_speed_mps", "lost_after_s", "lost_nis_per_dof",
-                    "pf_fixed_sigma_m", "speed_of_sound_m_s", "heading_offset_sigma_rad")
+                    "pf_fixed_sigma_m", "pf_unfixed_sigma_m", "speed_of_sound_m_s",
+                    "heading_offset_sigma_rad")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -298,8 +327,9 @@ class PipelineCounters:
 class StepOutput:
     """The estimate at ``t_ns`` and the update reports since the previous output.
 
-    ``fixed``: the pipeline has a position fix (EKF: initialised from a fix; particle filter: the
-    cloud's position σ below ``pf_fixed_sigma_m``).
+    ``fixed``: the pipeline has a position fix and is not lost (EKF: initialised from a fix;
+    particle filter: its cloud's position σ has come below ``pf_fixed_sigma_m`` since its last
+    global initialisation).
     """
 
     t_ns: int
@@ -433,6 +463,7 @@ class NavigationPipeline:
         self._bad_since_ns: int | None = None
         self._lost = False
         self._converged = False
+        self._pf_fix_now = False
         self._history.clear()
         self._track.clear()
         self._cutter.reset()
@@ -764,6 +795,18 @@ class NavigationPipeline:
             del self._pings[:i]
         return sectors
 
+    def _last_grad(self, pings: list[Ping], grad: int) -> list[Ping]:
+        """The most recent pings covering ``grad`` of head travel."""
+        travel = 0
+        i = len(pings) - 1
+        while i > 0:
+            d = (pings[i].angle_grad - pings[i - 1].angle_grad) % GRAD_PER_TURN
+            travel += min(d, GRAD_PER_TURN - d)
+            if travel > grad:
+                break
+            i -= 1
+        return pings[i:]
+
     def _window_grad(self, pings: Sequence[Ping]) -> int:
         travel = 0
         for a, b in itertools.pairwise(pings):
@@ -778,6 +821,10 @@ class NavigationPipeline:
         pings = [p for p in self._pings if since_ns is None or p.t_ns > since_ns]
         if len(pings) < 3 or self._window_grad(pings) < c.fix_min_grad:
             return False
+        if self._lost:
+            # De-skewed by rotation only (the lost filter's velocity is not to be trusted):
+            # keep the window short (fix_min_grad) so that the motion blurs it little.
+            pings = self._last_grad(pings, c.fix_min_grad)
         self.counters.fix_attempts += 1
         try:
             scan = Scan.from_pings(pings, "partial")
@@ -787,9 +834,10 @@ class NavigationPipeline:
             if start is None or t_ref < start:
                 t_ref = int(scan.t_ns[-1])
             deskew = self._track.deskew(scan.t_ns, t_ref)
-            if not self._fixed:
-                # Before the first fix the accelerometer biases (and so the velocity) are
-                # unknown: de-skew the rotation only (the gyro is good), not the translation.
+            blind = not self._fixed or self._lost
+            if blind:
+                # Before the first fix (or once lost) the velocity is not known (the
+                # accelerometer biases are not): de-skew the rotation only (the gyro is good).
                 deskew[:, :2] = 0.0
             compass = self._attitudes.yaw_at(t_ref)
             b_hat, b_sigma = 0.0, c.heading_offset_sigma_rad
@@ -816,7 +864,7 @@ class NavigationPipeline:
         # de-skewed by rotation only: a speed up to fix_speed_mps (uniform, σ = v/√3) moves the
         # pings by up to v·T/2 from the middle one over a window of T seconds.
         var_xy = c.fix_sigma_m**2
-        if not self._fixed:
+        if not self._fixed or self._lost:
             span_s = (int(scan.t_ns[-1]) - int(scan.t_ns[0])) * 1e-9
             var_xy += (c.fix_speed_mps / math.sqrt(3.0) * span_s / 2.0) ** 2
         cov = np.array(hyp.cov, dtype=np.float64) + np.diag(
@@ -836,8 +884,22 @@ class NavigationPipeline:
             if not self.is_pf:  # the particle filter's first fix is when its cloud converges
                 self.first_fix_t_ns = t_ref
         ad = self.adapter
-        n = self._history.replace_at(ad, t_ref, lambda: ad.set_belief(belief),
-                                     _TrackRebuilder(self._track))
+        keep_velocity = not self._fixed and not self.is_pf
+        reset_velocity = self._lost  # the lost filter's velocity is what went wrong
+
+        def set_state(a: Adapter) -> None:
+            b = belief
+            if keep_velocity and not reset_velocity:
+                # Before the first fix the vague start dead-reckoned the IMU from its own
+                # velocity prior: keep that velocity (the fix says nothing about it).
+                prior = a.belief()
+                x, P = np.array(b.x), np.array(b.P)
+                x[_V] = prior.x[_V]
+                P[np.ix_(_V, _V)] = prior.P[np.ix_(_V, _V)]
+                b = Belief(b.t_ns, x, P)
+            a.set_belief(b)
+
+        n = self._history.replace_at(ad, t_ref, set_state, _TrackRebuilder(self._track))
         if n < 0:  # outside the history: set it now
             ad.set_belief(belief)
             self._history.begin(ad)
@@ -1150,6 +1212,7 @@ class NavigationPipeline:
                     others=self._pf_others(b), t_ns=self.adapter.t_ns)
                 self.counters.resets += 1
                 self._converged = False
+                self._fixed = False
                 self._history.begin(self.adapter)
                 self._lost = False
                 self._good_ns = self.adapter.t_ns
@@ -1169,9 +1232,11 @@ class NavigationPipeline:
             self.counters.invalid_belief += 1
             return []
         speed = math.hypot(float(b.x[State.VX]), float(b.x[State.VY]))
-        if speed > c.max_speed_mps:
+        if speed > c.max_speed_mps and self._fixed and not self._lost:
             self.counters.absurd_velocity += 1
-            if self._fixed or self.is_pf:
+            if not self.is_pf:
+                # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
+                # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
         fixed = self._fixed and not self._lost
         if self.is_pf:
@@ -1182,7 +1247,15 @@ class NavigationPipeline:
                 if self.first_fix_t_ns is None:
                     self.first_fix_t_ns = t
                     self.counters.initialisations += int(c.pf_init == "global")
-            fixed = converged
+            # The cloud reports a fix while its spread is small: it gets one below
+            # pf_fixed_sigma_m and keeps it until the spread exceeds pf_unfixed_sigma_m
+            # (hysteresis), never while lost. A cloud spread along an unseen axis is no fix.
+            spread = max(b.std(State.X), b.std(State.Y))
+            if self._pf_fix_now:
+                self._pf_fix_now = spread < c.pf_unfixed_sigma_m
+            else:
+                self._pf_fix_now = converged
+            fixed = self._fixed and not self._lost and self._pf_fix_now
         self._last_output_ns = t
         out = StepOutput(t, b, tuple(self._pending), fixed)
         self._pending = []
