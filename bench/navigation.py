@@ -6,7 +6,8 @@ kidnap) and seed, the run's events are simulated once and fed to both pipelines
 scenario and filter it prints, pooled over the seeds:
 
 - horizontal RMSE, p95 and max, and the yaw RMSE, after the first fix ("all") and in steady state
-  (``t ≥ --steady-s``);
+  (``t ≥ --steady-s``), pooled over the seeds (a few divergent runs dominate it), plus the median
+  of the per-run steady RMSE and how many runs reach 0.10 m;
 - mean NEES of the pose ``(x, y, ψ)`` (3 dof) and the share of evaluation times whose average over
   the seeds lies in the χ² 95 % band for that many seeds (the band is printed);
 - RMSE / PCRLB: the steady-state RMSE over the bound's RMS position error at the same times
@@ -222,10 +223,21 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
     resets = sum(r.resets for r in runs)
     rt = statistics.mean(r.runtime_s for r in runs)
     dur = runs[0].duration_s
+    def steady_sel(r: FilterRun) -> NDArray[np.bool_]:
+        m = np.isfinite(r.err_m) & (r.t_ns >= steady_s * NS)
+        if name == "kidnap":
+            m &= (r.t_ns < KIDNAP_AT_S * NS) | (r.t_ns >= (KIDNAP_AT_S + 25) * NS)
+        return m
+
+    per_run = [rms(r.err_m[steady_sel(r)]) for r in runs]
+    per_run = [v for v in per_run if math.isfinite(v)]
+    med = statistics.median(per_run) if per_run else math.nan
+    n_good = sum(1 for v in per_run if v <= 0.10)
     line = (f"{name:12s} {label:3s} all: RMSE {_fmt(rms(err[ok]))} p95 {_fmt(p95(err[ok]))} "
             f"max {_fmt(float(err[ok].max()) if ok.any() else None)} yaw "
             f"{_fmt(math.degrees(rms(yaw[ok])), '.2f')}° | steady: RMSE {_fmt(rms(err[st]))} "
-            f"p95 {_fmt(p95(err[st]))} yaw {_fmt(math.degrees(rms(yaw[st])), '.2f')}° | NEES "
+            f"p95 {_fmt(p95(err[st]))} yaw {_fmt(math.degrees(rms(yaw[st])), '.2f')}°, per-run "
+            f"median {_fmt(med)}, ≤ 0.10 m in {n_good}/{len(runs)} | NEES "
             f"{_fmt(nees_mean, '.2f')} band [{lo:.2f}, {hi:.2f}] in {_fmt(inside * 100, '.0f')}% "
             f"| RMSE/PCRLB {_fmt(ratio, '.2f')} | fix {_fmt(statistics.median(ffs) if ffs else None, '.1f')}"
             f"/{_fmt(max(ffs) if ffs else None, '.1f')} s never {never} | fixed "
