@@ -133,8 +133,9 @@ class MeasurementModel(Protocol):
         ...
 
 
-class _ModelBase:
-    """Shared residual and log-likelihood of the concrete models."""
+class ModelBase:
+    """Shared ``dim``, ``angular``, residual and log-likelihood of concrete models: a subclass
+    sets ``_angular`` (which components wrap) and implements ``h`` and ``jacobian``."""
 
     _angular: tuple[bool, ...] = ()
 
@@ -160,7 +161,7 @@ class _ModelBase:
 
 
 @dataclass(frozen=True)
-class CornerBody(_ModelBase):
+class CornerBody(ModelBase):
     """A convex map corner at ``map_xy_m`` seen in the body frame: ``R(ψ)ᵀ (m − t)`` (m)."""
 
     map_xy_m: tuple[float, float] | NDArray[np.float64]
@@ -196,7 +197,7 @@ class CornerBody(_ModelBase):
 
 
 @dataclass(frozen=True)
-class WallLine(_ModelBase):
+class WallLine(ModelBase):
     """A map wall, outward line ``n(normal_rad)·p = distance_m`` (map frame), seen as body
     ``(d, α) = (e − n·t, wrap(φ − ψ))`` (module docstring). ``distance_m`` is signed."""
 
@@ -248,7 +249,7 @@ class WallLine(_ModelBase):
 
 
 @dataclass(frozen=True)
-class CompassHeading(_ModelBase):
+class CompassHeading(ModelBase):
     """The compass yaw ``wrap(ψ + map_heading_rad + b_ψ)`` (rad); ``map_heading_rad`` is the
     compass heading of map +x."""
 
@@ -271,7 +272,7 @@ class CompassHeading(_ModelBase):
 
 
 @dataclass(frozen=True)
-class DepthGauge(_ModelBase):
+class DepthGauge(ModelBase):
     """Depth from the pressure sensor: ``h(x) = Z`` (m, positive down)."""
 
     _angular = (False,)

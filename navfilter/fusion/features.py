@@ -57,16 +57,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from imu.decode import AttitudeSample, DepthSample
 from navfilter.core.measurement import (
     CompassHeading,
     DepthGauge,
     Measurement,
+    ModelBase,
     WallLine,
-    gaussian_log_likelihood,
-    wrap_residual,
 )
 from navfilter.core.state import State
 from sonar.features import Extraction
@@ -122,13 +121,14 @@ _V = [State.VX, State.VY]
 
 
 @dataclass(frozen=True, eq=False)
-class DeskewedWall:
+class DeskewedWall(ModelBase):
     """A :class:`~navfilter.core.measurement.WallLine` seen through a de-skew done with the
     map-frame velocity ``v0_mps`` and sensitivity ``G`` (module docstring)."""
 
     base: WallLine
     G: NDArray[np.float64]
     v0_mps: NDArray[np.float64]
+    _angular = (False, True)  # (d, α): α wraps
 
     def __post_init__(self) -> None:
         G = np.array(self.G, dtype=np.float64)
@@ -141,14 +141,6 @@ class DeskewedWall:
         v0.setflags(write=False)
         object.__setattr__(self, "G", G)
         object.__setattr__(self, "v0_mps", v0)
-
-    @property
-    def dim(self) -> int:
-        return 2
-
-    @property
-    def angular(self) -> tuple[bool, ...]:
-        return (False, True)
 
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
@@ -163,27 +155,19 @@ class DeskewedWall:
         H[:, _V] = -self.G
         return H
 
-    def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:
-        return wrap_residual(z, z_hat, self.angular)
-
-    def log_likelihood(
-        self, z: ArrayLike, R: ArrayLike, particles: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        X = np.atleast_2d(np.asarray(particles, dtype=np.float64))
-        return gaussian_log_likelihood(self.residual(z, self.h(X)), R)
-
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 
 
 @dataclass(frozen=True, eq=False)
-class EchoOnWall:
+class EchoOnWall(ModelBase):
     """One echo point ``point_body_m`` on the map wall ``n(normal_rad)·p = distance_m`` (outward
     line, map frame): ``h(x) = n·(t + R(ψ) p_b) − e`` (module docstring)."""
 
     normal_rad: float
     distance_m: float
     point_body_m: NDArray[np.float64]
+    _angular = (False,)
 
     def __post_init__(self) -> None:
         p = np.array(self.point_body_m, dtype=np.float64).reshape(-1)
@@ -193,14 +177,6 @@ class EchoOnWall:
                              f"{self.distance_m!r}, {p.tolist()}")
         p.setflags(write=False)
         object.__setattr__(self, "point_body_m", p)
-
-    @property
-    def dim(self) -> int:
-        return 1
-
-    @property
-    def angular(self) -> tuple[bool, ...]:
-        return (False,)
 
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
@@ -220,12 +196,3 @@ class EchoOnWall:
         H[0, State.X], H[0, State.Y] = n
         H[0, State.YAW] = float(n @ (_J @ rp))
         return H
-
-    def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:
-        return wrap_residual(z, z_hat, self.angular)
-
-    def log_likelihood(
-        self, z: ArrayLike, R: ArrayLike, particles: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        X = np.atleast_2d(np.asarray(particles, dtype=np.float64))
-        return gaussian_log_likelihood(self.residual(z, self.h(X)), R)

@@ -52,6 +52,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from imu.sim import Kinematics
 from navfilter.core.association import map_landmarks
 from navfilter.core.measurement import CompassHeading, DepthGauge
 from navfilter.core.motion import MotionInput
@@ -231,20 +232,6 @@ def bound_rms_position_m(B: NDArray[np.float64], xy_index: Sequence[int] = (0, 1
     return math.sqrt(float(np.mean(tr)))
 
 
-class _Kinematics(Protocol):
-    """What the truth gives at one time (``imu.sim.Kinematics``)."""
-
-    x_m: float
-    y_m: float
-    z_m: float
-    yaw_rad: float
-    vx_mps: float
-    vy_mps: float
-    ax_mps2: float
-    ay_mps2: float
-    yaw_rate_rad_s: float
-
-
 @dataclass(frozen=True)
 class TruthSensors:
     """The sensors of a scenario as the bound sees them (see the module docstring)."""
@@ -266,7 +253,7 @@ class TruthSensors:
     wall_sigma_rad: float = math.radians(0.8)
 
 
-def _true_state(k: _Kinematics, compass_offset_rad: float) -> NDArray[np.float64]:
+def _true_state(k: Kinematics, compass_offset_rad: float) -> NDArray[np.float64]:
     x = np.zeros(DIM)
     x[State.X], x[State.Y], x[State.YAW] = k.x_m, k.y_m, k.yaw_rad
     x[State.VX], x[State.VY] = k.vx_mps, k.vy_mps
@@ -275,7 +262,7 @@ def _true_state(k: _Kinematics, compass_offset_rad: float) -> NDArray[np.float64
     return x
 
 
-def _true_input(k: _Kinematics) -> MotionInput:
+def _true_input(k: Kinematics) -> MotionInput:
     c, s = math.cos(k.yaw_rad), math.sin(k.yaw_rad)
     a = np.array([c * k.ax_mps2 + s * k.ay_mps2, -s * k.ax_mps2 + c * k.ay_mps2])
     return MotionInput(a, k.yaw_rate_rad_s)
@@ -300,7 +287,7 @@ def _tls_cov(p: NDArray[np.float64], sigma_m: float) -> tuple[float, float, NDAr
 
 
 def scenario_steps(
-    truth: Callable[[int], _Kinematics],
+    truth: Callable[[int], Kinematics],
     sensors: TruthSensors,
     t0_ns: int,
     t1_ns: int,
