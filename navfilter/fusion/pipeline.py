@@ -233,13 +233,18 @@ class PipelineConfig:
     pf_unfixed_sigma_m: float = 0.6
     pf_lost_quality: float = 0.3
     pf_velocity_sigma_mps: float = 0.05
+    # A prior pose (the run config's [initial]); None: global localization.
+    initial_xy_m: tuple[float, float] | None = None
+    initial_sigma_m: float = 1.0
+    initial_yaw_rad: float | None = None
+    initial_yaw_sigma_rad: float = math.radians(10.0)
 
     def __post_init__(self) -> None:
         positive = ("compass_period_s", "compass_sigma_rad", "depth_sigma_m", "history_s",
                     "track_s", "max_input_hold_s", "max_time_jump_s", "max_accel_mps2",
                     "max_yaw_rate_rad_s", "max_speed_mps", "lost_after_s", "lost_nis_per_dof",
                     "pf_fixed_sigma_m", "pf_unfixed_sigma_m", "speed_of_sound_m_s",
-                    "heading_offset_sigma_rad")
+                    "heading_offset_sigma_rad", "initial_sigma_m", "initial_yaw_sigma_rad")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -715,9 +720,20 @@ class NavigationPipeline:
         P = np.zeros((DIM, DIM))
         x[[State.X, State.Y]] = 0.5 * (lo + hi)
         P[State.X, State.X], P[State.Y, State.Y] = ((hi - lo) / 2.0) ** 2
+        if c.initial_xy_m is not None:
+            x[[State.X, State.Y]] = c.initial_xy_m
+            P[State.X, State.X] = P[State.Y, State.Y] = c.initial_sigma_m**2
         sb, sc = c.heading_offset_sigma_rad, c.compass_sigma_rad
         x[State.YAW] = float(wrap_angle(att.yaw_rad - c.map_heading_rad))
         P[State.YAW, State.YAW] = sb**2 + sc**2
+        if c.initial_yaw_rad is not None:
+            # The prior's yaw and the compass (through the unknown offset) combined:
+            # x̂ = (a/σa² + b/σb²)/(1/σa² + 1/σb²) about the prior, σ² = 1/(1/σa² + 1/σb²).
+            va, vb = c.initial_yaw_sigma_rad**2, sb**2 + sc**2
+            d = float(wrap_angle(x[State.YAW] - c.initial_yaw_rad))
+            x[State.YAW] = float(wrap_angle(c.initial_yaw_rad + d * va / (va + vb)))
+            P[State.YAW, State.YAW] = va * vb / (va + vb)
+            sb = min(sb, math.sqrt(va + sc**2))
         P[State.HDG_OFF, State.HDG_OFF] = sb**2
         P[State.YAW, State.HDG_OFF] = P[State.HDG_OFF, State.YAW] = -(sb**2)
         for i in (State.VX, State.VY):
@@ -734,7 +750,7 @@ class NavigationPipeline:
     def _start(self, att: AttitudeSample) -> None:
         c = self.config
         vague = self._vague_belief(att)
-        if self.is_pf and c.pf_init == "global":
+        if self.is_pf and c.pf_init == "global" and c.initial_xy_m is None:
             self.estimator.global_init(
                 c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
                 heading_offset_sigma_rad=c.heading_offset_sigma_rad,
@@ -857,7 +873,7 @@ class NavigationPipeline:
         # The compass decides among the fix's poses (the rectangle's twin, a 90° look-alike) and
         # must agree with the one chosen: a fix the heading prior rules out is no fix.
         hyp = resolve_symmetric(fix, yaw_prior, yaw_sigma, c.gate_probability)
-        if not hyp.consistent:
+        if not hyp.consistent or not self._agrees_with_prior(hyp.xy_m):
             self.counters.fix_failures += 1
             return False
         # The fix's covariance only reflects the line fits. Before the first fix the window was
@@ -912,6 +928,14 @@ class NavigationPipeline:
         self._good_ns = t_ref
         self._bad_since_ns = None
         return True
+
+    def _agrees_with_prior(self, xy_m: Sequence[float]) -> bool:
+        """Before the first fix, a prior position (``initial_xy_m``) must be within its 3σ."""
+        c = self.config
+        if self._fixed or c.initial_xy_m is None:
+            return True
+        d = math.hypot(xy_m[0] - c.initial_xy_m[0], xy_m[1] - c.initial_xy_m[1])
+        return d <= 3.0 * c.initial_sigma_m
 
     def _fix_of(self, scan: Scan, deskew: NDArray[np.float64], yaw_prior: float,
                 yaw_sigma: float) -> PoseFix | None:
