@@ -929,7 +929,7 @@ class NavigationPipeline:
         self._bad_since_ns = None
         return True
 
-    def _agrees_with_prior(self, xy_m: Sequence[float]) -> bool:
+    def _agrees_with_prior(self, xy_m: NDArray[np.float64]) -> bool:
         """Before the first fix, a prior position (``initial_xy_m``) must be within its 3σ."""
         c = self.config
         if self._fixed or c.initial_xy_m is None:
