@@ -1,8 +1,8 @@
 """Exception hierarchy of the sonar package.
 
 ``SonarError`` ⊃ ``ProtocolError`` ⊃ ``ChecksumError``; ``LogFormatError`` for damaged Ping Viewer
-logs; ``ScanError`` for scans that cannot be assembled or processed. Messages carry the offending
-values.
+logs; ``ScanError`` for scans that cannot be assembled or processed; ``DeviceError`` for a Ping360
+link that cannot be configured or opened. Messages carry the offending values.
 """
 
 
@@ -24,3 +24,8 @@ class LogFormatError(SonarError):
 
 class ScanError(SonarError):
     """Pings that cannot form a scan (mixed settings, bad angles, no samples)."""
+
+
+class DeviceError(SonarError):
+    """A Ping360 link cannot start: a bad device string, baud rate or scan setting, or a port that
+    cannot be opened. The message is one line naming the offending value."""
