@@ -2,7 +2,9 @@
 
 ``ImuError`` is the base; ``ImuConfigError`` (also a ``ValueError``) is raised for bad decoder or
 simulator settings, with the offending values in its message. Bad *data* never raises: the decoder
-counts and drops it.
+counts and drops it. ``LinkError`` is raised at start-up by :mod:`imu.link` for an unusable
+connection (a bad connection string, a port that cannot be bound or opened), with a one-line
+message naming the value.
 """
 
 
@@ -16,3 +18,7 @@ class ImuConfigError(ImuError, ValueError):
 
 class ImuDataError(ImuError, ValueError):
     """A sample constructed in code has the wrong shape (decoded data never raises)."""
+
+
+class LinkError(ImuError):
+    """The MAVLink connection cannot be used (raised at start-up, one line naming the value)."""

@@ -361,3 +361,48 @@ def to_mavlink_dict(sample: Sample, decoder_config: DecoderConfig | None = None)
         "press_abs": dc.pressure_from_depth_hpa(sample.depth_m), "press_diff": 0.0,
         "temperature": 2000, "temperature_press_diff": 0,
     }
+
+
+# Per-sample models (for a live emulator that samples the truth at its own clock). They are the
+# equations simulate_imu applies, with the standard-normal draws passed in, so that a caller can
+# draw them one sample at a time; simulate_imu itself is left unchanged.
+
+
+def attitude_sample_at(
+    k: Kinematics, t_ns: int, config: ImuSimConfig, noise: NDArray[np.float64]
+) -> AttitudeSample:
+    """ATTITUDE model of the module doc for the truth ``k`` at ``t_ns``.
+
+    ``noise`` is 6 standard normals: tilt (roll, pitch), yaw, then the three gyro axes.
+    """
+    c = config
+    n = np.asarray(noise, dtype=np.float64).reshape(6)
+    bg = np.asarray(c.gyro_bias_rad_s, dtype=np.float64)
+    yaw_off = c.map_heading_rad + c.compass_offset_rad
+    w = body_rates_rad_s(k) + bg + c.gyro_noise_rad_s * n[3:]
+    return AttitudeSample(
+        int(t_ns),
+        k.roll_rad + c.attitude_tilt_noise_rad * n[0],
+        k.pitch_rad + c.attitude_tilt_noise_rad * n[1],
+        wrap_angle_rad(k.yaw_rad + yaw_off + c.attitude_yaw_noise_rad * n[2]),
+        float(w[0]),
+        float(w[1]),
+        float(w[2]),
+        source="ATTITUDE",
+    )
+
+
+def imu_sample_at(k: Kinematics, t_ns: int, config: ImuSimConfig, noise: NDArray[np.float64]) -> ImuSample:
+    """SCALED_IMU2 model of the module doc; ``noise`` is 6 standard normals (accel xyz, gyro xyz)."""
+    c = config
+    n = np.asarray(noise, dtype=np.float64).reshape(6)
+    ba = np.asarray(c.accel_bias_mps2, dtype=np.float64)
+    bg = np.asarray(c.gyro_bias_rad_s, dtype=np.float64)
+    f = specific_force_mps2(k, c.gravity_mps2) + ba + c.accel_noise_mps2 * n[:3]
+    w = body_rates_rad_s(k) + bg + c.gyro_noise_rad_s * n[3:]
+    return ImuSample(int(t_ns), f, w, source="SCALED_IMU2")
+
+
+def depth_sample_at(k: Kinematics, t_ns: int, config: ImuSimConfig, noise: float) -> DepthSample:
+    """Depth model of the module doc (``depth = z + σ_z n``); ``noise`` is one standard normal."""
+    return DepthSample(int(t_ns), k.z_m + config.depth_noise_m * float(noise), source="SCALED_PRESSURE2")
