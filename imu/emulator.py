@@ -153,9 +153,9 @@ class AutopilotEmulator:
         self._hb: deque[tuple[int, dict[str, Any]]] = deque(maxlen=max_records)
         self._next_connect = 0.0
         self._c: dict[str, int] = dict.fromkeys(
-            ("heartbeats_tx", "messages_tx", "bytes_tx", "garbage_bytes_tx", "suppressed", "rx_bytes",
-             "rx_messages", "rx_bad_data", "rx_unknown", "heartbeats_rx", "commands_rx", "intervals_set",
-             "intervals_unsupported", "requests", "origin_rejected", "origin_accepted", "origin_ignored",
+            ("heartbeats_tx", "messages_tx", "bytes_tx", "garbage_bytes_tx", "suppressed", "unsent",
+             "rx_bytes", "rx_messages", "rx_bad_data", "rx_unknown", "heartbeats_rx", "commands_rx",
+             "intervals_set", "intervals_unsupported", "requests", "origin_rejected", "origin_accepted", "origin_ignored",
              "vpe_rx", "odometry_rx", "connections", "disconnects", "connect_failures"), 0)
         self._by_type_tx: dict[str, int] = {}
 
@@ -294,36 +294,45 @@ class AutopilotEmulator:
                 self._next_connect = time.monotonic() + 0.2
         return data
 
-    def _write(self, buf: bytes) -> None:
+    def _write(self, buf: bytes) -> bool:
+        """Write to the peer; False when there is none yet (no TCP client, no UDP peer heard)."""
         c = self._conn
         if c is None:
-            return
+            return False
         if isinstance(c, mavutil.mavtcp | mavutil.mavtcpin):
             if c.port is None:
-                return
+                return False
             try:
-                c.port.send(buf)
+                c.port.sendall(buf)  # loopback test peer: tiny frames, never a full buffer
             except OSError:
-                pass
-        else:
-            c.write(buf)
+                return False
+            return True
+        if c.udp_server and not c.clients:
+            return False
+        c.write(buf)
+        return True
 
-    def _emit(self, msg: Any) -> None:
+    def _emit(self, msg: Any) -> bool:
         with self._lock:
             if time.monotonic() < self._silent_until:
                 self._c["suppressed"] += 1
-                return
+                return False
             junk = bytes(self._garbage)
             self._garbage.clear()
         buf = msg.pack(self._mav, force_mavlink1=self.mavlink1)
         self._mav.seq = (self._mav.seq + 1) % 256
-        self._write(junk + buf)
+        if not self._write(junk + buf):
+            with self._lock:
+                self._c["unsent"] += 1
+                self._garbage[:0] = junk  # keep it for the next frame that reaches a peer
+            return False
         with self._lock:
             self._c["messages_tx"] += 1
             self._c["bytes_tx"] += len(buf)
             self._c["garbage_bytes_tx"] += len(junk)
             t = msg.get_type()
             self._by_type_tx[t] = self._by_type_tx.get(t, 0) + 1
+        return True
 
     # ----------------------------------------------------------------- the thread
 
@@ -366,8 +375,8 @@ class AutopilotEmulator:
 
     def _emit_due(self, now: float) -> None:
         if now >= self._hb_due:
-            self._emit(self._mav.heartbeat_encode(12, 3, 81, 19, 3))
-            self._count("heartbeats_tx")
+            if self._emit(self._mav.heartbeat_encode(12, 3, 81, 19, 3)):
+                self._count("heartbeats_tx")
             self._hb_due = max(self._hb_due + 1.0, now + 0.5)
         for name, period in list(self._period_s.items()):
             if period is None or now < self._due[name]:
