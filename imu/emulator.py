@@ -152,11 +152,12 @@ class AutopilotEmulator:
         self._odo: deque[tuple[int, dict[str, Any]]] = deque(maxlen=max_records)
         self._hb: deque[tuple[int, dict[str, Any]]] = deque(maxlen=max_records)
         self._next_connect = 0.0
-        self._c: dict[str, int] = dict.fromkeys(
-            ("heartbeats_tx", "messages_tx", "bytes_tx", "garbage_bytes_tx", "suppressed", "unsent",
-             "rx_bytes", "rx_messages", "rx_bad_data", "rx_unknown", "heartbeats_rx", "commands_rx",
-             "intervals_set", "intervals_unsupported", "requests", "origin_rejected", "origin_accepted", "origin_ignored",
-             "vpe_rx", "odometry_rx", "connections", "disconnects", "connect_failures"), 0)
+        self._c: dict[str, int] = dict.fromkeys((
+            "heartbeats_tx", "messages_tx", "bytes_tx", "garbage_bytes_tx", "suppressed", "unsent",
+            "rx_bytes", "rx_messages", "rx_bad_data", "rx_unknown", "heartbeats_rx", "commands_rx",
+            "intervals_set", "intervals_unsupported", "requests", "origin_rejected", "origin_accepted",
+            "origin_ignored", "vpe_rx", "odometry_rx", "connections", "disconnects", "connect_failures",
+        ), 0)
         self._by_type_tx: dict[str, int] = {}
 
     # ----------------------------------------------------------------- public API
