@@ -49,18 +49,25 @@ pymavlink's own parser skips the whole claimed length of a bad frame (PROTOCOLS.
 junk chunk before each of 300 frames only 68 came through) and reports frames with unknown ids
 unchecked. :class:`MavlinkBytes` frames the stream itself and lets pymavlink decode only
 candidates that pass cheap header checks: start byte 0xFD (MAVLink 2) or 0xFE (MAVLink 1); for
-MAVLink 2 incompat flags ⊆ {signed}; a message id of the dialect; 1 ≤ length ≤ that message's
-full payload. ``MAVLink.decode`` then checks the CRC (with the id's CRC_EXTRA). Any failure skips
-ONE byte and searches for the next start byte, so a real frame after junk is always found again;
-a candidate is only waited for when its header is plausible (at most 280 bytes). Measured on the
-same test as PROTOCOLS §6 (random junk chunks of 1–64 bytes, truncated frames, frames with a bad
-CRC, absurd lengths, one before each of 300 real frames): see ``tests/test_imu_link.py``
-(``test_resync_*``): pymavlink 2.4.50 keeps about a quarter of them, MavlinkBytes all but the
-rare ones whose junk happens to form a valid-looking candidate. The output depends only on the
-byte stream, not on how it was split into reads, so live and replay agree.
+MAVLink 2 incompat flags ⊆ {signed}; a message id of the dialect (a random 24-bit MAVLink 2 id is
+almost never one); a length ≥ 1, and for MAVLink 1 ≤ the message's full payload (MAVLink 2 may carry
+extension fields newer than our dialect: the CRC decides). ``MAVLink.decode`` then checks the CRC
+(with the id's CRC_EXTRA). Any failure skips ONE byte and searches for the next start byte, so a
+real frame after junk is always found again. An incomplete candidate with a plausible header is
+waited for (at most 280 bytes), unless a complete valid frame already starts after it: then it is
+junk (real frames do not carry whole frames in their payload) and the frames behind it are not
+held back. Measured (the tests'
+``test_resync_*`` stream: one junk chunk of PROTOCOLS §6's kinds, i.e. 1–64 random bytes with or
+without start bytes, a truncated frame, a frame with a bad CRC or an absurd length, before each of
+300 real frames, read in 57-byte pieces; 3 seeds × MAVLink 1 and 2): pymavlink 2.4.50's parser
+keeps 60–75 of the 300, MavlinkBytes all 300, at ≈ 4.5 ms per 27 kB on this machine. On a clean
+stream it costs ≈ 9 µs per message with ``to_dict`` (pymavlink's parser ≈ 8 µs). The output depends
+on the bytes and their split into reads; it is the same for any split except when a real frame's
+payload holds a whole valid frame (tunnelled MAVLink; not on these links). Live and replay feed the
+same reads, so they agree exactly.
 
 Counters (``counters``): ``rx_bytes, rx_reads, rx_messages, rx_autopilot_messages, bad_data``
-(junk runs), ``junk_bytes, crc_errors, unknown_msgid, bad_header, mavlink1_frames,
+(junk runs), ``junk_bytes, crc_errors, unknown_msgid, bad_header, overtaken, mavlink1_frames,
 mavlink2_frames, signed_frames, heartbeats_rx, heartbeats_tx, intervals_sent, intervals_acked,
 intervals_refused, interval_timeouts, origin_sent, origin_confirmed, origin_mismatch, link_lost,
 recoveries, connects, reconnects, connect_failures, disconnects, read_errors, tx_vpe, tx_odometry,
@@ -256,7 +263,8 @@ def _message_class(name: str) -> Any:
 
 
 _PARSER_COUNTERS = ("bytes", "messages", "bad_data", "junk_bytes", "crc_errors", "unknown_msgid",
-                    "bad_header", "mavlink1_frames", "mavlink2_frames", "signed_frames")
+                    "bad_header", "overtaken", "mavlink1_frames", "mavlink2_frames", "signed_frames")
+_BAD_HEADER, _UNKNOWN, _WAIT, _READY = range(4)
 
 
 class MavlinkBytes:
@@ -269,7 +277,8 @@ class MavlinkBytes:
     Counters: ``bytes`` fed, ``messages`` decoded, ``bad_data`` (runs of skipped bytes between
     good frames), ``junk_bytes`` (bytes skipped), ``crc_errors`` (plausible candidates that failed
     the CRC or the decode), ``unknown_msgid``, ``bad_header`` (impossible flags or length),
-    ``mavlink1_frames``, ``mavlink2_frames``, ``signed_frames``.
+    ``overtaken`` (incomplete candidates given up because a complete valid frame starts after
+    them), ``mavlink1_frames``, ``mavlink2_frames``, ``signed_frames``.
     """
 
     def __init__(self) -> None:
@@ -294,6 +303,57 @@ class MavlinkBytes:
             self._c["bad_data"] += 1
         self._c["junk_bytes"] += n
 
+    def _probe(self, i: int) -> tuple[int, int, int]:
+        """``(verdict, frame length, version)`` of the candidate at ``buf[i]`` (a start byte)."""
+        buf = self._buf
+        avail = len(buf) - i
+        if buf[i] == 0xFD:
+            if avail < 10:
+                return _WAIT, 0, 2
+            mlen, iflags = buf[i + 1], buf[i + 2]
+            if iflags & ~0x01:
+                return _BAD_HEADER, 0, 2
+            msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+            flen, version = 12 + mlen + (13 if iflags & 0x01 else 0), 2
+        else:
+            if avail < 6:
+                return _WAIT, 0, 1
+            mlen, msg_id = buf[i + 1], buf[i + 5]
+            flen, version = 8 + mlen, 1
+        cls = self._map.get(msg_id)
+        if cls is None:
+            return _UNKNOWN, 0, version
+        # MAVLink 2 never sends an empty payload; a longer payload than we know can be a newer
+        # dialect's extension fields (the CRC decides). MAVLink 1 has no extensions.
+        if mlen < 1 or (version == 1 and mlen > cls.unpacker.size):
+            return _BAD_HEADER, 0, version
+        return (_READY if avail >= flen else _WAIT), flen, version
+
+    def _decode(self, i: int, flen: int) -> Any:
+        try:
+            return self._mav.decode(bytearray(self._buf[i : i + flen]))
+        except Exception:  # noqa: BLE001 - CRC, length or payload errors alike
+            return None
+
+    def _overtaken(self, i: int) -> bool:
+        """Whether a complete, valid frame starts after the incomplete candidate at ``i``.
+
+        Then the candidate is junk (a real frame does not carry a whole valid frame in its payload),
+        and waiting for its claimed length would only delay the frames behind it.
+        """
+        buf, n = self._buf, len(self._buf)
+        j = i + 1
+        while j < n:
+            j2, j1 = buf.find(0xFD, j), buf.find(0xFE, j)
+            j = j2 if j1 < 0 else j1 if j2 < 0 else min(j2, j1)
+            if j < 0:
+                return False
+            verdict, flen, _ = self._probe(j)
+            if verdict == _READY and self._decode(j, flen) is not None:
+                return True
+            j += 1
+        return False
+
     def feed(self, data: bytes | bytearray | memoryview) -> list[dict[str, Any]]:
         """Append ``data``; return the messages completed by it, in stream order."""
         c = self._c
@@ -312,42 +372,22 @@ class MavlinkBytes:
             if j > i:
                 self._skip(j - i)
                 i = j
-            avail = n - i
-            if buf[i] == 0xFD:
-                if avail < 10:
-                    break
-                mlen, iflags = buf[i + 1], buf[i + 2]
-                msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
-                if iflags & ~0x01:
-                    c["bad_header"] += 1
-                    self._skip(1)
-                    i += 1
-                    continue
-                flen = 12 + mlen + (13 if iflags & 0x01 else 0)
-                version = 2
-            else:
-                if avail < 6:
-                    break
-                mlen, msg_id = buf[i + 1], buf[i + 5]
-                flen = 8 + mlen
-                version = 1
-            cls = self._map.get(msg_id)
-            if cls is None:
-                c["unknown_msgid"] += 1
+            verdict, flen, version = self._probe(i)
+            if verdict == _WAIT:
+                if not self._overtaken(i):
+                    break  # plausible and incomplete: wait for the rest (≤ 280 bytes)
+                c["overtaken"] += 1
                 self._skip(1)
                 i += 1
                 continue
-            if mlen < 1 or mlen > cls.unpacker.size:
-                c["bad_header"] += 1
+            if verdict != _READY:
+                c["unknown_msgid" if verdict == _UNKNOWN else "bad_header"] += 1
                 self._skip(1)
                 i += 1
                 continue
-            if avail < flen:
-                break  # plausible and incomplete: wait for the rest (≤ 280 bytes)
-            try:
-                m = self._mav.decode(bytearray(buf[i : i + flen]))
-                d = m.to_dict()
-            except Exception:  # noqa: BLE001 - CRC, length or payload errors alike: resync
+            m = self._decode(i, flen)
+            d = None if m is None else m.to_dict()
+            if d is None:
                 c["crc_errors"] += 1
                 self._skip(1)
                 i += 1
@@ -359,7 +399,7 @@ class MavlinkBytes:
             out.append(d)
             c["messages"] += 1
             c["mavlink2_frames" if version == 2 else "mavlink1_frames"] += 1
-            if version == 2 and iflags & 0x01:
+            if version == 2 and buf[i + 2] & 0x01:
                 c["signed_frames"] += 1
             self._in_junk = False
             i += flen
@@ -812,8 +852,8 @@ class MavlinkLink:
         with self._lock:
             out = dict(self._c)
         p = self._parser.counters
-        for k in ("bad_data", "junk_bytes", "crc_errors", "unknown_msgid", "bad_header", "mavlink1_frames",
-                  "mavlink2_frames", "signed_frames"):
+        for k in ("bad_data", "junk_bytes", "crc_errors", "unknown_msgid", "bad_header", "overtaken",
+                  "mavlink1_frames", "mavlink2_frames", "signed_frames"):
             out[k] = p[k]
         return out
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import time
 from collections.abc import Callable
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pymavlink.generator.mavcrc import x25crc
 
 from imu.decode import DecoderConfig, MavlinkDecoder, wrap_angle_rad
 from imu.emulator import AutopilotEmulator
@@ -386,10 +388,18 @@ def test_resync_every_frame_survives_junk_before_it(version: int) -> None:
     # pymavlink 2.4.50's own parser keeps 60-75 of these 300 frames (PROTOCOLS §6 measured 68).
     rng = np.random.default_rng(11 + version)
     real = real_frames(300, version)
-    stream = b"".join(junk_chunk(rng, real) + f for f in real)
+    pieces = [junk_chunk(rng, real) + f for f in real]
+    stream = b"".join(pieces)
+    frame_end = np.cumsum([len(x) for x in pieces])
     p = MavlinkBytes()
-    out = [m for i in range(0, len(stream), 57) for m in p.feed(stream[i : i + 57])]
+    out, read_of = [], []
+    for k, i in enumerate(range(0, len(stream), 57)):
+        got = p.feed(stream[i : i + 57])
+        out += got
+        read_of += [k] * len(got)
     assert out == decoded(real)  # all 300, in order, field for field
+    # None is held back by the junk before it: each comes out of the read that completes it.
+    assert read_of == [int((e - 1) // 57) for e in frame_end]
     c = p.counters
     assert c["messages"] == 300 and c["bad_data"] == 300 and c[f"mavlink{version}_frames"] == 300
     assert c["junk_bytes"] == len(stream) - sum(map(len, real)) and p.pending == 0
@@ -429,6 +439,16 @@ def test_parser_counts_crc_unknown_and_signed_frames() -> None:
     assert p.feed(bad + unknown + good) == decoded([good])
     c = p.counters
     assert c["crc_errors"] >= 1 and c["unknown_msgid"] >= 1 and c["bad_data"] == 1
+    # A MAVLink 2 payload longer than our dialect knows (a newer extension field) is still taken.
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    m0 = mav.attitude_encode(1, 0.1, 0.2, 0.3, 0.01, 0.02, 0.03)
+    b = m0.pack(mav)
+    payload = b[10:-2] + b"\x01\x02\x03\x04"
+    head = bytes([0xFD, len(payload)]) + b[2:10]
+    crc = x25crc(head[1:] + payload)
+    crc.accumulate(bytes([m0.crc_extra]))
+    (ext,) = p.feed(head + payload + struct.pack("<H", crc.crc))
+    assert (ext["yaw"], ext["yawspeed"]) == (float(np.float32(0.3)), float(np.float32(0.03)))
     signer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     signer.signing.secret_key = bytes(32)
     signer.signing.sign_outgoing = True
