@@ -22,8 +22,10 @@ up; PROTOCOLS.md §1.7).
 
 Protocol and scan
 -----------------
-After each open: ``general_request(device_information)``, then ``general_request(protocol_version)``
-(optional: a device that does not answer it is still used). Then the scan, by one of two strategies:
+After each open: ``general_request(device_information)``, then ``general_request(protocol_version)``.
+Neither is required: after ``max_timeouts`` unanswered ``device_information`` requests the link
+scans anyway (firmware unknown, so with transducer requests under ``mode="auto"``), and an
+unanswered ``protocol_version`` costs one timeout. Then the scan, by one of two strategies:
 
 - ``transducer``: one request per head angle, the next sent as soon as the reply with that angle
   arrives (as Ping Viewer does), or re-sent after a timeout. A reply whose angle is not the one
@@ -43,7 +45,7 @@ Timeouts and failures
 ---------------------
 A request's deadline is ``request_timeout_s`` plus the head's travel at Ping Viewer's 2.4 s per turn.
 On a timeout the link re-sends (after a break and ``'U'`` on serial: Ping Viewer found firmware 3.1.1
-hangs otherwise). ``max_timeouts`` consecutive timeouts or NACKs, a read or write error (the port
+hangs otherwise). ``max_timeouts`` consecutive scan timeouts or NACKs, a read or write error (the port
 vanished: a USB adapter pulled, a pty closed) or an ICMP "port unreachable" on UDP close the port;
 it is re-opened *by the configured path* every ``reopen_period_s`` (a re-created pty or a re-enumerated
 adapter may sit behind the same link under a new ``/dev/pts/N``), then the handshake and the scan
@@ -807,6 +809,7 @@ class Ping360Link:
         if isinstance(msg, DeviceData | AutoDeviceData):
             self._count("pings" if msg.data else "empty_replies")
             if isinstance(msg, AutoDeviceData):
+                self._head_angle = msg.angle
                 if state == "auto":
                     self._consecutive = 0
                     self._auto_seen = True
@@ -888,6 +891,15 @@ class Ping360Link:
             return
         self._connected = False
         self._consecutive += 1
+        if state == "info" and self._consecutive >= self.config.max_timeouts:
+            # Every Ping360 answers device_information, but a device (or a bridge, or another
+            # emulator) that does not may still serve profiles: try, with transducer requests.
+            log.log(logging.DEBUG if self._failing else logging.WARNING,
+                    "sonar link %s: no device_information after %d requests; scanning anyway",
+                    self.config.device, self._consecutive)
+            self._consecutive = 0
+            self._start_scan(now)
+            return
         if state == "auto" and not self._auto_seen and self._consecutive >= 2:
             self._fall_back(now, f"no auto_device_data after {self._consecutive} auto_transmit commands")
             return

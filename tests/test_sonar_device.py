@@ -23,7 +23,7 @@ from sonar.device import DeviceConfig, Ping360Link, ScanSettings, parse_device, 
 from sonar.emulator import Ping360Emulator
 from sonar.errors import DeviceError, SonarError
 from sonar.geometry import SonarMount, range_settings, sample_ranges_m
-from sonar.messages import AutoDeviceData, DeviceData, DeviceInformation, decode
+from sonar.messages import AutoDeviceData, DeviceData, DeviceInformation, Transducer, decode
 from sonar.poolmap import PoolMap
 from sonar.protocol import PacketParser
 from sonar.sim import SonarSimConfig, static_trajectory
@@ -358,7 +358,7 @@ def test_udp_device_that_stops_answering_is_reconnected(
         wait_for(lambda: link.counters["pings"] >= 20)
         emu.unplug()
         t0 = time.monotonic()
-        wait_for(lambda: link.counters["link_failures"] >= 2)
+        wait_for(lambda: link.counters["reopens"] >= 1)  # failed, then re-opened (UDP always opens)
         assert not link.connected
         before = link.counters
         emu.replug()
@@ -367,8 +367,8 @@ def test_udp_device_that_stops_answering_is_reconnected(
     finally:
         link.stop()
     c = link.counters
-    assert before["timeouts"] >= 3 * before["link_failures"] >= 6
-    assert c["reopens"] >= 2
+    assert before["timeouts"] >= 3 * before["link_failures"] >= 3
+    assert c["reopens"] >= 1 and c["link_failures"] >= 1
     # Bounded retries: at most one re-open per reopen period (plus the handshake's timeouts).
     assert c["reopens"] <= elapsed / 0.2 + 1
     # Every request after the unplug was dropped (the first timeout's request may predate it).
@@ -411,6 +411,50 @@ def test_garbage_is_counted_and_pings_keep_flowing(
     assert sink.total_bytes == c["bytes_rx"] == emu.counters["tx_bytes"]
 
 
+def test_a_device_that_only_answers_transducer_requests_is_still_scanned() -> None:
+    """Another implementation of the protocol: no device_information, no protocol_version."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.05)
+    done = threading.Event()
+
+    def serve() -> None:
+        parser = PacketParser()
+        while not done.is_set():
+            try:
+                data, addr = sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            for packet in parser.feed(data):
+                req = decode(packet)
+                if isinstance(req, Transducer):
+                    sock.sendto(DeviceData(1, req.gain_setting, req.angle, req.transmit_duration,
+                                           req.sample_period, req.transmit_frequency,
+                                           req.number_of_samples, bytes(req.number_of_samples)).encode(),
+                                addr)
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    sink = Sink()
+    scan = ScanSettings(range_m=2.0, step_grad=7)
+    link = Ping360Link(DeviceConfig(f"udp:127.0.0.1:{sock.getsockname()[1]}", scan=scan,
+                                    request_timeout_s=0.1), sink)
+    try:
+        link.start()
+        wait_for(lambda: link.counters["pings"] >= 30)
+        assert link.strategy == "transducer" and link.firmware is None
+        link.stop()
+    finally:
+        done.set()
+        server.join()
+        sock.close()
+    c = link.counters
+    assert (c["timeouts"], c["link_failures"], c["auto_commands"]) == (3, 0, 0)
+    profiles = sink.profiles()
+    assert [m.angle for m in profiles] == expected_angles(scan, len(profiles))
+    assert all(m.number_of_samples == range_settings(2.0).number_of_samples for m in profiles)
+
+
 def test_silent_udp_peer_costs_bounded_retries_and_a_failing_sink_is_counted() -> None:
     silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     silent.bind(("127.0.0.1", 0))  # bound but never read: requests vanish without an ICMP error
@@ -423,10 +467,10 @@ def test_silent_udp_peer_costs_bounded_retries_and_a_failing_sink_is_counted() -
     try:
         port = silent.getsockname()[1]
         link = Ping360Link(DeviceConfig(f"udp:127.0.0.1:{port}", request_timeout_s=0.1,
-                                        reopen_period_s=0.25, max_timeouts=2), bad_sink)
+                                        reopen_period_s=0.25, max_timeouts=1), bad_sink)
         link.start()
         t0 = time.monotonic()
-        wait_for(lambda: link.counters["link_failures"] >= 2)
+        wait_for(lambda: link.counters["link_failures"] >= 1)
         # Answer once from the "device" side (to the link's latest socket): the link must
         # survive its sink raising.
         silent.setblocking(False)
@@ -450,5 +494,6 @@ def test_silent_udp_peer_costs_bounded_retries_and_a_failing_sink_is_counted() -
     c = link.counters
     assert c["pings"] == 0 and c["frames"] == 1 and c["sink_errors"] == 1 and len(calls) == 1
     assert c["reopens"] <= elapsed / 0.25 + 1
-    assert c["timeouts"] >= 2 * c["link_failures"]
+    # Each failure: one unanswered device_information, then one unanswered transducer request.
+    assert c["timeouts"] >= 2 * c["link_failures"] >= 2
     assert c["internal_errors"] == 0 and not link.connected
