@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,9 +37,9 @@ SXY, SXP, SYP = 0.004, 0.001, -0.0004
 COV_MAP = np.array([[SX2, SXY, SXP], [SXY, SY2, SYP], [SXP, SYP, SP2]])
 
 
-def vpe_30deg(**kw):
-    args = dict(usec=1_234_567, x_m=4.0, y_m=2.0, z_m=1.5, yaw_rad=math.radians(10.0), cov_xy_yaw=COV_MAP,
-                var_z_m2=0.04, map_heading_rad=H30)
+def vpe_30deg(**kw: Any) -> dict[str, Any]:
+    args: dict[str, Any] = dict(usec=1_234_567, x_m=4.0, y_m=2.0, z_m=1.5, yaw_rad=math.radians(10.0),
+                                cov_xy_yaw=COV_MAP, var_z_m2=0.04, map_heading_rad=H30)
     args.update(kw)
     return vision_position_estimate(**args)
 
@@ -155,12 +156,12 @@ def test_vpe_refuses_bad_input(kw: dict, needle: str) -> None:
         vpe_30deg(**kw)
 
 
-def odo(**kw):
+def odo(**kw: Any) -> dict[str, Any]:
     cov = np.zeros((5, 5))
     cov[:3, :3] = COV_MAP
     cov[3:, 3:] = [[0.01, 0.002], [0.002, 0.0225]]
-    args = dict(usec=99, x_m=4.0, y_m=2.0, z_m=1.5, yaw_rad=math.radians(10.0), vx_mps=0.5, vy_mps=-0.2,
-                cov=cov, var_z_m2=0.04, map_heading_rad=H30, quality=80)
+    args: dict[str, Any] = dict(usec=99, x_m=4.0, y_m=2.0, z_m=1.5, yaw_rad=math.radians(10.0), vx_mps=0.5,
+                                vy_mps=-0.2, cov=cov, var_z_m2=0.04, map_heading_rad=H30, quality=80)
     args.update(kw)
     return odometry(**args)
 

@@ -11,6 +11,7 @@ import socket
 import struct
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.generator.mavcrc import x25crc
 
-from imu.decode import DecoderConfig, MavlinkDecoder, wrap_angle_rad
+from imu.decode import DecoderConfig, ImuSample, MavlinkDecoder, wrap_angle_rad
 from imu.emulator import AutopilotEmulator
 from imu.encode import vision_position_estimate
 from imu.errors import LinkError
@@ -65,9 +66,9 @@ def emulator(connection: str, **kw) -> AutopilotEmulator:
                              **kw)
 
 
-def link_config(connection: str, **kw) -> LinkConfig:
-    args = dict(connection=connection, streams_hz=STREAMS, origin=ORIGIN, silence_timeout_s=0.8,
-                retry_period_s=0.3, heartbeat_period_s=0.5)
+def link_config(connection: str, **kw: Any) -> LinkConfig:
+    args: dict[str, Any] = dict(connection=connection, streams_hz=STREAMS, origin=ORIGIN,
+                                silence_timeout_s=0.8, retry_period_s=0.3, heartbeat_period_s=0.5)
     args.update(kw)
     return LinkConfig(**args)
 
@@ -323,7 +324,7 @@ def test_bad_connections_raise_one_line_link_errors() -> None:
                            ({"origin": (95.0, 0.0, 0.0)}, "origin"),
                            ({"retry_period_s": 0.0}, "retry_period_s")):
             with pytest.raises(LinkError, match=needle):
-                LinkConfig(**kw)  # type: ignore[arg-type]
+                LinkConfig(**kw)
         link = MavlinkLink(LinkConfig(connection="udpin:127.0.0.1:0"), lambda t, d: None)
         with pytest.raises(LinkError, match="do not match"):
             link.send_vision_position_estimate({"usec": 1, "x": 0.0})
@@ -473,17 +474,18 @@ def test_per_sample_models_reproduce_simulate_imu(stream: str) -> None:
     samples = simulate_imu(kin, 0, 2_000_000_000, cfg, np.random.default_rng(5))
     rng = np.random.default_rng(5)
     rng.uniform(0.0, 1.0)  # the stream's random phase
+    mine: list[Any]
     if stream == "depth":
         noise = rng.normal(0.0, 1.0, len(samples))
         mine = [depth_sample_at(kin(s.t_ns), s.t_ns, cfg, float(noise[i])) for i, s in enumerate(samples)]
     else:
         noise = rng.normal(0.0, 1.0, (len(samples), 6))
-        f = attitude_sample_at if stream == "attitude" else imu_sample_at
-        mine = [f(kin(s.t_ns), s.t_ns, cfg, noise[i]) for i, s in enumerate(samples)]  # type: ignore[operator]
+        f: Callable[..., Any] = attitude_sample_at if stream == "attitude" else imu_sample_at
+        mine = [f(kin(s.t_ns), s.t_ns, cfg, noise[i]) for i, s in enumerate(samples)]
     assert len(samples) > 15
     for a, b in zip(samples, mine, strict=True):
-        if stream == "imu":
-            assert a.t_ns == b.t_ns and np.array_equal(a.accel_mps2, b.accel_mps2)  # type: ignore[union-attr]
-            assert np.array_equal(a.gyro_rad_s, b.gyro_rad_s)  # type: ignore[union-attr]
+        if isinstance(a, ImuSample):
+            assert a.t_ns == b.t_ns and np.array_equal(a.accel_mps2, b.accel_mps2)
+            assert np.array_equal(a.gyro_rad_s, b.gyro_rad_s)
         else:
             assert a == b
