@@ -17,6 +17,7 @@ up; PROTOCOLS.md §1.7).
   3 Mbaud. The Ping360 detects the baud rate itself: on every open, and before every retry, the link
   sends a line break and then ``'U'`` (PROTOCOLS.md §1.6, as brping does). The break also stops an
   ``auto_transmit`` stream.
+  POSIX only: the port's descriptor is waited on with ``select``.
 - UDP: a connected datagram socket. An empty datagram is the network form of a line break (the
   BlueOS/ping-viewer bridge convention); it is sent before ``motor_off`` when stopping a stream.
 
@@ -60,7 +61,8 @@ Counters (``Ping360Link.counters``)
 with data), ``empty_replies``, ``requests`` (transducer requests), ``auto_commands``, ``timeouts``,
 ``nacks``, ``stale_replies``, ``opens`` (successful opens, the first included), ``reopens``
 (successful re-opens after a failure), ``open_failures``, ``link_failures``, ``auto_fallbacks``,
-``garbage_bytes``, ``checksum_errors``, ``oversize_frames`` (from the parser), ``decode_errors``
+``garbage_bytes``, ``checksum_errors``, ``oversize_frames`` (from the parser), ``parser_flushes``
+(a false start in garbage held a reply back until the deadline, see ``_on_deadline``), ``decode_errors``
 (valid frames with an unknown id or bad payload), ``other_messages``, ``sink_errors``,
 ``write_errors``, ``internal_errors``.
 """
@@ -127,7 +129,8 @@ AUTOBAUD_SETTLE_S = 0.01
 COUNTER_NAMES: tuple[str, ...] = (
     "bytes_rx", "reads", "frames", "pings", "empty_replies", "requests", "auto_commands",
     "timeouts", "nacks", "stale_replies", "opens", "reopens", "open_failures", "link_failures",
-    "auto_fallbacks", "garbage_bytes", "checksum_errors", "oversize_frames", "decode_errors",
+    "auto_fallbacks", "garbage_bytes", "checksum_errors", "oversize_frames", "parser_flushes",
+    "decode_errors",
     "other_messages", "sink_errors", "write_errors", "internal_errors",
 )
 
@@ -653,7 +656,9 @@ class Ping360Link:
             if not self._sink_error_logged:
                 self._sink_error_logged = True
                 log.exception("sonar link %s: the sink raised (counted in sink_errors)", self.config.device)
-        packets = self._parser.feed(data)
+        self._dispatch(self._parser.feed(data))
+
+    def _dispatch(self, packets: list[Packet]) -> None:
         p = self._parser
         with self._lock:
             self._counters["garbage_bytes"] = p.garbage_bytes
@@ -877,6 +882,15 @@ class Ping360Link:
         self._request_transducer(now)
 
     def _on_deadline(self, now: float) -> None:
+        if self._parser.buffered:
+            # A false start in garbage ('BR' and a plausible length) holds back the frames behind
+            # it until its claimed length has arrived, and nothing more comes while we wait for a
+            # reply: resolve it now (flush skips it and finds the frames it held back).
+            self._count("parser_flushes")
+            deadline = self._deadline
+            self._dispatch(self._parser.flush())
+            if self._transport is None or self._deadline != deadline:
+                return  # a held-back reply moved the scan on: no timeout after all
         state = self._state
         if state == "backoff":
             self._request_transducer(now)

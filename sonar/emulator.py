@@ -406,7 +406,7 @@ class Ping360Emulator:
                 "auto_transmits", "pings_sent", "empty_replies", "acks_sent", "nacks_sent",
                 "motor_offs", "resets", "breaks", "rx_garbage_bytes", "rx_checksum_errors",
                 "garbage_injected_bytes", "render_errors", "unplugs", "replugs", "udp_ignored",
-                "tx_dropped_bytes", "queue_overflows",
+                "tx_dropped_bytes", "queue_overflows", "internal_errors",
             ),
             0,
         )
@@ -580,7 +580,9 @@ class Ping360Emulator:
                         if p.plugged:
                             self._run_due(p, now)
                 except Exception:
-                    log.exception("Ping360 emulator: internal error (continuing)")
+                    self._counters["internal_errors"] += 1
+                    if self._counters["internal_errors"] <= 3:
+                        log.exception("Ping360 emulator: internal error (continuing)")
 
     def _next_due(self, p: _Port) -> float:
         if not p.plugged:
@@ -804,8 +806,9 @@ class Ping360Emulator:
         try:
             ping = self._simulator(s).ping(self.pose_at(t_ns), angle, t_ns)
             return ping.intensities.tobytes()
-        except (ValueError, ArithmeticError) as exc:
-            # A pose outside the pool (a scenario bug) must not silence the device: zeros, counted.
+        except Exception as exc:
+            # A pose outside the pool or a trajectory that raises (a scenario bug) must not
+            # silence the device: zeros, counted, logged once.
             self._counters["render_errors"] += 1
             if not self._render_error_logged:
                 self._render_error_logged = True

@@ -385,11 +385,12 @@ def test_garbage_is_counted_and_pings_keep_flowing(
     emu = emulator()
     sink = Sink()
     scan = ScanSettings(range_m=RANGE_M, step_grad=4, mode="transducer")
-    link = Ping360Link(DeviceConfig(serve(emu, kind, tmp_path), scan=scan), sink)
+    link = Ping360Link(DeviceConfig(serve(emu, kind, tmp_path), scan=scan, request_timeout_s=0.3), sink)
     link.start()
     junk = bytes(range(0x43, 0xFF)) + b"\x00\x01U"  # no 'B': every byte is garbage to the parser
     bad = bytearray(DeviceInformation(2, 67, 3, 3, 8).encode(2))
     bad[-1] ^= 0x5A  # a frame with a wrong checksum
+    false_start = b"BR" + (1500).to_bytes(2, "little") + b"\x00\x00\x00\x00"
     try:
         wait_for(lambda: link.counters["pings"] >= 10)
         emu.inject_garbage(junk)
@@ -401,11 +402,17 @@ def test_garbage_is_counted_and_pings_keep_flowing(
         wait_for(lambda: link.counters["checksum_errors"] == 1)
         n = link.counters["pings"]
         wait_for(lambda: link.counters["pings"] >= n + 10)
+        # A false start: 'BR' and a plausible length (1500 bytes) that the next reply cannot
+        # complete. The parser holds the reply back; at the deadline the link resolves it.
+        emu.inject_garbage(false_start)
+        wait_for(lambda: link.counters["parser_flushes"] == 1)
+        n = link.counters["pings"]
+        wait_for(lambda: link.counters["pings"] >= n + 10)
     finally:
         link.stop()
     c = link.counters
-    assert c["garbage_bytes"] == len(junk) + len(bad)
-    assert (c["checksum_errors"], c["timeouts"], c["link_failures"]) == (1, 0, 0)
+    assert c["garbage_bytes"] == len(junk) + len(bad) + len(false_start)
+    assert (c["checksum_errors"], c["timeouts"], c["link_failures"], c["stale_replies"]) == (1, 0, 0, 0)
     profiles = sink.profiles()
     assert [m.angle for m in profiles] == expected_angles(scan, len(profiles))
     assert sink.total_bytes == c["bytes_rx"] == emu.counters["tx_bytes"]
