@@ -95,7 +95,8 @@ class LogReport:
     messages
         Messages recovered (every topic, whatever filter :meth:`LogFile.messages` was given).
     chunks, chunks_corrupt
-        Complete chunk records found; of them, skipped as corrupt (CRC, decompression, layout).
+        Chunk records found whole in the file; of them, those skipped as corrupt (CRC,
+        decompression, inner layout, or a damaged record header that forced a resynchronisation).
     bytes_total, bytes_lost
         File size; bytes whose content could not be used: the incomplete record at the end of a
         truncated file, corrupt chunks, unknown records and bytes skipped to resynchronise.
@@ -269,6 +270,8 @@ class LogFile:
         self._by_topic: dict[str, int] = {}
         self._items: list[tuple[int, int, int]] = []    # (opcode, start, end) of chunks and messages
         self._lost = 0
+        self._damaged_chunks = 0   # chunk records whose header was damaged (skipped in pass 1)
+        self._seen_chunk = False
         self._problems: list[str] = []
         self._complete = False
         self._report: LogReport | None = None
@@ -360,7 +363,8 @@ class LogFile:
                                f"({size - pos} of {9 + length} bytes present: truncated)")
                     return
                 self._lose(pos, nxt, f"damaged record header at offset {pos} (length {length} runs "
-                           f"past the end); {nxt - pos} bytes skipped to the next chunk")
+                           f"past the end); {nxt - pos} bytes skipped to the next readable record")
+                self._damaged_chunks += op == _OP_CHUNK
                 pos = nxt
                 continue
             try:
@@ -369,7 +373,9 @@ class LogFile:
                 nxt = self._resync(pos + 1)
                 stop = size if nxt is None else nxt
                 self._lose(pos, stop, f"damaged {_OP_NAMES.get(op, 'record')} at offset {pos} ({e}); "
-                           f"{stop - pos} bytes skipped" + ("" if nxt is None else " to the next chunk"))
+                           f"{stop - pos} bytes skipped"
+                           + ("" if nxt is None else " to the next readable record"))
+                self._damaged_chunks += op == _OP_CHUNK
                 if nxt is None:
                     return
                 pos = nxt
@@ -393,14 +399,32 @@ class LogFile:
             self._lose(pos, self.size, f"{self.size - pos} unexpected bytes after the footer at offset {pos}")
 
     def _resync(self, start: int) -> int | None:
-        """Offset of the first record at or after ``start`` with an exact chunk layout."""
+        """Offset of the first record at or after ``start`` with the exact layout of a Chunk or a
+        Metadata record: the two kinds that never occur inside a chunk, so the scan cannot lock
+        onto the inner records of a damaged uncompressed chunk and take them unchecked."""
         buf, size = self._buf, self.size
-        q = buf.find(b"\x06", start)
-        while q != -1:
-            if _chunk_layout(buf, q, size) is not None:
-                return q
-            q = buf.find(b"\x06", q + 1)
-        return None
+        best: int | None = None
+        for marker, ok in ((b"\x06", lambda q: _chunk_layout(buf, q, size) is not None),
+                           (b"\x0c", self._metadata_at)):
+            q = buf.find(marker, start)
+            while q != -1 and (best is None or q < best):
+                if ok(q):
+                    best = q
+                    break
+                q = buf.find(marker, q + 1)
+        return best
+
+    def _metadata_at(self, q: int) -> bool:
+        if q + 9 > self.size:
+            return False
+        (length,) = _U64.unpack_from(self._buf, q + 1)
+        if q + 9 + length > self.size:
+            return False
+        try:
+            _parse_metadata(self._buf, q + 9, q + 9 + length)
+        except (_Damaged, struct.error):
+            return False
+        return True
 
     def _record(self, op: int, pos: int, end: int) -> bool:
         """Check and take in one top-level record; True for the Footer."""
@@ -411,9 +435,22 @@ class LogFile:
             if _chunk_layout(buf, pos, self.size) is None:
                 raise _Damaged("chunk fields do not add up to the record length")
             self._items.append((op, pos, end))
+            self._seen_chunk = True
         elif op == _OP_MESSAGE:
             if length < _MESSAGE_HEAD.size:
                 raise _Damaged(f"message record of {length} bytes")
+            # The spec puts a channel's record before its messages: a "message" on an unknown
+            # channel is a damaged record (a chunk whose opcode byte was hit), not data.
+            (cid,) = _U16.unpack_from(buf, body)
+            if cid not in self._channels:
+                raise _Damaged(f"message on channel {cid}, which no earlier record defines")
+            # One flipped bit turns a MessageIndex (0x07, after every chunk) into a Message (0x05)
+            # on a real channel; navfilter logs keep every message inside chunks.
+            if self.is_navfilter_log:
+                raise _Damaged("a message outside the chunks of a navfilter log")
+            if self._seen_chunk and (
+                    _U32.unpack_from(buf, body + 2)[0] == length - 6 and (length - 6) % 16 == 0):
+                raise _Damaged("a message index with a damaged opcode")
             self._items.append((op, pos, end))
         elif op == _OP_MESSAGE_INDEX:
             if length < 6 or _U32.unpack_from(buf, body + 2)[0] != length - 6 or (length - 6) % 16:
@@ -563,7 +600,8 @@ class LogFile:
         self._warned = True
         self._report = LogReport(
             complete=self._complete, messages=n_messages,
-            chunks=sum(1 for op, _, _ in self._items if op == _OP_CHUNK), chunks_corrupt=corrupt,
+            chunks=sum(1 for op, _, _ in self._items if op == _OP_CHUNK) + self._damaged_chunks,
+            chunks_corrupt=corrupt + self._damaged_chunks,
             bytes_total=self.size, bytes_lost=self._lost + lost, last_log_time_ns=last,
             problems=tuple(self._problems + problems), navfilter_log=self.is_navfilter_log,
             messages_unknown_channel=unknown)
