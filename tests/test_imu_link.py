@@ -406,6 +406,22 @@ def test_resync_every_frame_survives_junk_before_it(version: int) -> None:
     assert c["junk_bytes"] == len(stream) - sum(map(len, real)) and p.pending == 0
 
 
+def test_feed_selected_frames_like_feed_and_decodes_only_what_is_asked() -> None:
+    rng = np.random.default_rng(4)
+    real = real_frames(200)
+    stream = b"".join(junk_chunk(rng, real) + f for f in real)
+    full, sel = MavlinkBytes(), MavlinkBytes()
+    a = [m for i in range(0, len(stream), 41) for m in full.feed(stream[i : i + 41])]
+    b = [m for i in range(0, len(stream), 41) for m in sel.feed_selected(stream[i : i + 41], {"HEARTBEAT"})]
+    assert full.counters == sel.counters and len(a) == len(b) == 200
+    for x, y in zip(a, b, strict=True):
+        if x["mavpackettype"] == "HEARTBEAT":
+            assert y == x
+        else:
+            keys = ("mavpackettype", "_srcSystem", "_srcComponent", "_seq", "_mavlink_version")
+            assert y == {k: x[k] for k in keys}
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.integers(1, 400), min_size=1, max_size=30), st.integers(0, 2**32 - 1))
 def test_output_does_not_depend_on_how_the_stream_is_split(cuts: list[int], seed: int) -> None:
