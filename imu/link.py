@@ -75,7 +75,7 @@ Counters (``counters``): ``rx_bytes, rx_reads, rx_messages, rx_autopilot_message
 (junk runs), ``junk_bytes, crc_errors, unknown_msgid, bad_header, overtaken, mavlink1_frames,
 mavlink2_frames, signed_frames, heartbeats_rx, heartbeats_tx, intervals_sent, intervals_acked,
 intervals_refused, interval_timeouts, origin_sent, origin_confirmed, origin_mismatch, link_lost,
-recoveries, connects, reconnects, connect_failures, disconnects, read_errors, tx_vpe, tx_odometry,
+recoveries, connects, reconnects, connect_failures, disconnects, tx_vpe, tx_odometry,
 tx_messages, tx_dropped, tx_no_peer, sink_errors, handler_errors, rx_own``.
 """
 
@@ -810,7 +810,7 @@ class MavlinkLink:
             ("rx_bytes", "rx_reads", "rx_messages", "rx_autopilot_messages", "heartbeats_rx", "heartbeats_tx",
              "intervals_sent", "intervals_acked", "intervals_refused", "interval_timeouts", "origin_sent",
              "origin_confirmed", "origin_mismatch", "link_lost", "recoveries", "connects", "reconnects",
-             "connect_failures", "disconnects", "read_errors", "tx_vpe", "tx_odometry", "tx_messages",
+             "connect_failures", "disconnects", "tx_vpe", "tx_odometry", "tx_messages",
              "tx_dropped", "tx_no_peer", "sink_errors", "handler_errors", "rx_own"), 0)
         self._streams = [
             _Stream(name, int(getattr(mavlink, f"MAVLINK_MSG_ID_{name}")), int(round(1e6 / hz)))
