@@ -197,8 +197,9 @@ def test_any_cut_recovers_exactly_the_complete_chunks_before_it(log: Layout, scr
     assert r.complete == (cut == len(log.data))
     assert r.last_log_time_ns == (max(m[1] for m in expected) if expected else None)
     assert (len(r.problems) == 1) == (lost > 0) and r.messages == len(expected)
-    # The topics and metadata come from outside the chunks: all there from the first bytes on.
+    # The topics and metadata come from outside the chunks: known at open, before any chunk is read.
     assert lf.is_navfilter_log == (cut >= lf_metadata_end(log))
+    assert {m[0] for m in expected} <= set(LogFile.open(path).topics)
 
 
 def lf_metadata_end(log: Layout) -> int:

@@ -561,3 +561,27 @@ def test_a_full_disk_is_survived_and_what_was_written_stays_readable(tmp_path: P
     # What reached the disk is a prefix of what was written, in whole chunks.
     assert 100 < len(got) <= int(messages)
     assert [m.data for m in got] == [bytes([i % 256]) * 1224 for i in range(len(got))]
+
+
+def test_fsync_runs_off_the_caller_thread_and_stops_at_close(tmp_path: Path) -> None:
+    path = tmp_path / "sync.mcap"
+    rec = Recorder(path, config_toml="", metadata={}, flush_period_s=0.05, fsync=True)
+    assert any(t.name == "recorder-fsync" for t in threading.enumerate())
+    for i in range(100):
+        rec.raw("mavlink", 10**9 + i * 10 * MS, b"m%d" % i)
+    rec.close()
+    c = rec.counters
+    assert c["flushes"] >= 19 and c["fsyncs"] >= 1 and c["fsync_errors"] == 0
+    assert not any(t.name == "recorder-fsync" for t in threading.enumerate())
+    lf = LogFile.open(path)
+    assert [m.data for m in lf.messages()] == [b"m%d" % i for i in range(100)] and lf.report.complete
+
+
+def test_display_period_zero_draws_every_estimate(tmp_path: Path) -> None:
+    path = tmp_path / "all.mcap"
+    b = _start_belief()
+    with Recorder(path, config_toml="", metadata={}, display_period_s=0.0) as rec:
+        for i in range(20):
+            rec.estimate(StepOutput(i * MS, dataclasses.replace(b, t_ns=i * MS), (), True), 0.0)
+    counts = rec.topic_counts
+    assert counts["/filter/estimate"] == counts["/filter/pose"] == counts["/filter/pose_cov"] == 20

@@ -53,21 +53,26 @@ Surviving a crash
 Chunks are small (``chunk_size``) and closed, and the file flushed to the OS, whenever the log time
 has advanced by ``flush_period_s`` since the last flush (checked on every message and by
 :meth:`Recorder.maybe_flush`, which the live loop calls when idle), so a SIGKILL or power cut loses
-at most the open chunk: ``flush_period_s`` of log time plus what the OS had not written yet (no
-fsync). Each Schema and Channel record is written twice: into the chunk that first uses it (as the
-stock writer does; it is CRC-protected there) and once outside any chunk, before that chunk, so a
-salvaging reader can still name the topics of later chunks when that chunk is the one damaged.
+at most the open chunk: ``flush_period_s`` of log time. A power cut also loses what the OS had
+not yet written to the device, up to ~30 s on Linux, unless ``fsync=True`` (a background thread
+fsyncs after every flush). Each Schema and Channel record is written twice: into the chunk that
+first uses it (as the stock writer does; it is CRC-protected there) and once outside any chunk,
+before that chunk, so a salvaging reader can still name the topics of later chunks when that chunk
+is the one damaged.
 
 A failing disk (``OSError``) is logged once and counted; the recorder then drops what follows
 rather than taking the navigation down with it (:attr:`Recorder.failed`).
 
 Cost
 ----
-Measured on this machine (x86-64, Python 3.11, protobuf upb, zstd level 3): see the figures in the
-helper's report and ``Recorder.counters``. Per call: raw ≈ 4 µs, ping (100 bins) ≈ 25 µs, attitude
-≈ 8 µs, estimate (JSON x/P + pose + ellipse + tf) ≈ 60 µs, reports ≈ 15 µs per report; a chunk's
-zstd compression + CRC ≈ 0.4 ms per 64 kB. A live run at 30 pings/s and 120 MAVLink messages/s costs
-well under 1 % of one core here (a Raspberry Pi 4 is ~3-4× slower).
+Measured on the 2-core development machine (x86-64, Python 3.11, protobuf upb), 60 s of log time
+with 30 pings/s (1224-byte frames), 110 MAVLink reads/s, 50 attitudes and 50 estimates/s, 30 update
+reports/s (3 reports each), 10 VPE/s: per call raw ≈ 8.5 µs (sonar ≈ 20 µs with the chunk
+compression it triggers, amortised), ping (100 bins) ≈ 31 µs, attitude ≈ 11 µs, estimate ≈ 44 µs
+(the exact JSON of x and P, 90 float reprs, is 18 µs of it), reports ≈ 17 µs, vpe ≈ 17 µs,
+features ≈ 0.3 ms; 0.6 % of one core in total, 4.4 MB per minute with zstd (10 MB without: zstd
+costs ≈ 0.4 ms per 64 kB chunk and halves the file; lz4 5.4 MB). A Raspberry Pi 4 runs Python
+about 3-4× slower.
 """
 
 from __future__ import annotations
@@ -75,6 +80,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import subprocess
 import threading
 import time
@@ -422,6 +428,11 @@ class Recorder:
     ping_bins
         ``/sonar/ping`` keeps the strongest sample of each of this many range bins (a 1200-sample
         ping becomes 100 echoes by default); the full profile is in ``/raw/sonar``.
+    fsync
+        After each flush, also ``os.fsync`` the file, in a background thread (never blocking the
+        caller), so that a power cut, not only a killed process, loses about ``flush_period_s``:
+        without it Linux may hold written data in memory for up to ~30 s. Use it for live runs;
+        leave it off for replays and tests, which write much faster than real time.
     overwrite
         Replace an existing file; by default an existing file is refused (a log is never destroyed
         by accident).
@@ -446,6 +457,7 @@ class Recorder:
         compression: Literal["zstd", "lz4", "none"] = "zstd",
         ping_bins: int = 100,
         display_period_s: float = 0.1,
+        fsync: bool = False,
         overwrite: bool = False,
     ) -> None:
         if not (math.isfinite(flush_period_s) and flush_period_s > 0):
@@ -458,7 +470,8 @@ class Recorder:
         if ping_bins < 1:
             raise RecorderError(f"ping_bins must be at least 1, got {ping_bins!r}")
         if not (math.isfinite(display_period_s) and display_period_s >= 0):
-            raise RecorderError(f"display_period_s must be a number of seconds ≥ 0, got {display_period_s!r}")
+            raise RecorderError(f"display_period_s must be a number of seconds ≥ 0, "
+                                f"got {display_period_s!r}")
         self.path = Path(path)
         self.flush_period_ns = round(flush_period_s * 1e9)
         self.ping_bins = int(ping_bins)
@@ -467,7 +480,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._counters: dict[str, int] = {
             "messages": 0, "raw_bytes": 0, "flushes": 0, "dropped": 0, "encode_errors": 0,
-            "write_errors": 0, "bad_time": 0}
+            "write_errors": 0, "bad_time": 0, "fsyncs": 0, "fsync_errors": 0}
         self._topic_counts: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -514,13 +527,19 @@ class Recorder:
         except OSError as e:
             self._file.close()
             raise RecorderError(f"cannot write log {self.path}: {e.strerror or e}") from None
+        self._fsync_stop = False
+        self._fsync_wanted: threading.Event | None = threading.Event() if fsync else None
+        self._fsync_thread: threading.Thread | None = None
+        if fsync:
+            self._fsync_thread = threading.Thread(target=self._fsync_loop, name="recorder-fsync", daemon=True)
+            self._fsync_thread.start()
 
     # ------------------------------------------------------------------ state
 
     @property
     def counters(self) -> dict[str, int]:
         """A snapshot: messages, raw_bytes, flushes, dropped (after close/failure), encode_errors,
-        write_errors, bad_time (negative t_ns), bytes (file size so far)."""
+        write_errors, bad_time (negative t_ns), fsyncs, fsync_errors, bytes (file size so far)."""
         with self._lock:
             c = dict(self._counters)
             try:
@@ -611,9 +630,32 @@ class Recorder:
             return
         # A clock that jumped back by more than a period restarts the count instead of freezing it.
         if t_ns - last >= self.flush_period_ns or last - t_ns > self.flush_period_ns:
-            self._writer.flush()
+            self._flush_locked()
             self._last_flush_ns = t_ns
-            self._counters["flushes"] += 1
+
+    def _flush_locked(self) -> None:
+        self._writer.flush()
+        self._counters["flushes"] += 1
+        if self._fsync_wanted is not None:
+            self._fsync_wanted.set()
+
+    def _fsync_loop(self) -> None:
+        """Push flushed data to the storage device off the caller's thread: an fsync on an SD
+        card can take tens of ms, which the live loop must not wait for."""
+        wanted = self._fsync_wanted
+        assert wanted is not None
+        fd = self._file.fileno()
+        while True:
+            wanted.wait()
+            wanted.clear()
+            if self._fsync_stop:
+                return
+            try:
+                os.fsync(fd)
+                self._counters["fsyncs"] += 1
+            except OSError as e:
+                self._counters["fsync_errors"] += 1
+                self._warn_once("fsync", "fsync of %s failed: %s", self.path, e)
 
     def _fail(self, e: OSError) -> None:
         self._failed = True
@@ -947,8 +989,7 @@ class Recorder:
             if self._closed or self._failed:
                 return
             try:
-                self._writer.flush()
-                self._counters["flushes"] += 1
+                self._flush_locked()
                 if self._last_t_ns is not None:
                     self._last_flush_ns = self._last_t_ns
             except OSError as e:
@@ -973,6 +1014,18 @@ class Recorder:
             except OSError as e:
                 self._fail(e)
             finally:
+                if self._fsync_thread is not None:
+                    self._fsync_stop = True
+                    assert self._fsync_wanted is not None
+                    self._fsync_wanted.set()
+                    self._fsync_thread.join(timeout=2.0)
+                try:
+                    if self._fsync_thread is not None and not self._failed:
+                        self._file.flush()
+                        os.fsync(self._file.fileno())
+                        self._counters["fsyncs"] += 1
+                except OSError as e:
+                    self._fail(e)
                 try:
                     self._file.close()
                 except OSError as e:
