@@ -1,12 +1,21 @@
-"""``navfilter`` command line: ``navfilter fix`` prints a single-shot fix in the paper's Table 2."""
+"""``navfilter`` command line.
+
+``navfilter fix`` prints a single-shot fix in the paper's Table 2; ``navfilter run`` is the onboard
+process (:mod:`navfilter.runtime.live`); ``navfilter sim`` emulates a vehicle (Ping360 and
+autopilot) to run it against (:mod:`navfilter.runtime.emulate`).
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
+from imu.errors import ImuError
 from navfilter.runtime.config import ConfigError, pool_map_from, read_toml, sonar_mount_from
 from navfilter.runtime.fixreport import Pose2, format_table2, run_both
 from navfilter.runtime.scenarios import SCENARIOS
@@ -68,6 +77,53 @@ def cmd_fix(args: argparse.Namespace) -> int:
     return 0 if any(o.vehicle is not None for o in outcomes) else 3
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from navfilter.runtime import live  # I/O: links and recorder only when running
+    from navfilter.runtime.runconfig import load_run_config, parse_set
+
+    overrides: dict[tuple[str, str], Any] = {}
+    for a in args.set or ():
+        s, k, v = parse_set(a)
+        overrides[(s, k)] = v
+    flags = {("mavlink", "connection"): args.mavlink, ("sonar", "device"): args.sonar,
+             ("sonar", "baudrate"): args.baud, ("filter", "type"): args.filter}
+    overrides.update({k: v for k, v in flags.items() if v is not None})
+    if args.record is not None:
+        if args.record == "off":
+            overrides[("record", "enabled")] = False
+        else:
+            overrides[("record", "path")] = args.record
+    cfg = load_run_config(args.config, overrides)
+    return live.run(cfg, duration_s=args.duration)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from navfilter.runtime import emulate  # I/O: emulators only when simulating
+    from navfilter.runtime.vehiclesim import get_scenario
+
+    if args.sonar_pty is None and args.sonar_udp is None:
+        raise UsageError("give --sonar-pty PATH and/or --sonar-udp HOST:PORT")
+    udp = None
+    if args.sonar_udp is not None:
+        host, _, port = args.sonar_udp.rpartition(":")
+        if not host or not port.isdigit():
+            raise UsageError(f"--sonar-udp must be HOST:PORT, got {args.sonar_udp!r}")
+        udp = (host, int(port))
+    try:
+        scenario = get_scenario(args.scenario)
+    except KeyError as e:
+        raise UsageError(str(e.args[0])) from None
+    score = emulate.simulate(
+        scenario, args.seed, mavlink=args.mavlink, duration_s=args.duration,
+        pty_link=args.sonar_pty, udp=udp, results=Path(args.results) if args.results else None,
+        write_config=Path(args.write_config) if args.write_config else None,
+        config_mavlink=args.config_mavlink, mavlink1=args.mavlink1)
+    print(f"received {score.n} VISION_POSITION_ESTIMATE: horizontal RMSE {score.rmse_m:.3f} m, "
+          f"p95 {score.p95_m:.3f} m, max {score.max_m:.3f} m, yaw RMSE {score.yaw_rmse_deg:.2f}°, "
+          f"first at {score.first_s} s, {score.rate_hz:.1f} Hz, largest gap {score.max_gap_s:.2f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="navfilter", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -82,14 +138,43 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--heading-deg", type=float,
                    help="vehicle heading relative to the map (deg); default: the scenario's, or 0")
     f.set_defaults(func=cmd_fix)
+
+    r = sub.add_parser("run", help="the onboard process: Ping360 + autopilot links, filter, "
+                                   "VISION_POSITION_ESTIMATE, MCAP log")
+    r.add_argument("--config", metavar="FILE", required=True,
+                   help="run config (TOML; every key: navfilter/data/example-run.toml)")
+    r.add_argument("--mavlink", metavar="CONN", help="override mavlink.connection (pymavlink string)")
+    r.add_argument("--sonar", metavar="DEVICE", help="override sonar.device (serial path or udp:HOST:PORT)")
+    r.add_argument("--baud", type=int, help="override sonar.baudrate")
+    r.add_argument("--record", metavar="FILE|off", help="log to FILE (default under record.dir), or off")
+    r.add_argument("--filter", choices=("ekf", "pf"), help="override filter.type")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override any key")
+    r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: a signal)")
+    r.set_defaults(func=cmd_run)
+
+    e = sub.add_parser("sim", help="emulate a vehicle (Ping360 and ArduSub) driven by a scenario")
+    e.add_argument("--scenario", default="lawnmower", help="vehicle scenario (default lawnmower)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--mavlink", default="udpout:127.0.0.1:14550",
+                   help="the autopilot's end (default udpout:127.0.0.1:14550)")
+    e.add_argument("--mavlink1", action="store_true", help="speak MAVLink 1 only")
+    e.add_argument("--sonar-pty", metavar="PATH", help="serve the Ping360 on a pty linked at PATH")
+    e.add_argument("--sonar-udp", metavar="HOST:PORT", help="serve the Ping360 over UDP (port 0: any)")
+    e.add_argument("--duration", type=float, default=120.0, metavar="S")
+    e.add_argument("--results", metavar="FILE", help="write the received estimates and their errors (JSON)")
+    e.add_argument("--write-config", metavar="FILE", help="write a matching run config for navfilter run")
+    e.add_argument("--config-mavlink", metavar="CONN",
+                   help="mavlink.connection written to the config (default: the peer of --mavlink)")
+    e.set_defaults(func=cmd_sim)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except (ConfigError, UsageError, SonarError, OSError) as e:
+    except (ConfigError, UsageError, SonarError, ImuError, OSError) as e:
         print(f"navfilter: error: {e}", file=sys.stderr)
         return 2
 

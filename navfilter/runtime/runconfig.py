@@ -49,7 +49,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "initial": {"xy_m": None, "yaw_deg": None, "sigma_m": 1.0, "yaw_sigma_deg": 10.0},
     "filter": {"type": "ekf", "extractor": "robust", "particles": 5000, "seed": 0},
-    "output": {"rate_hz": 10.0, "odometry": False, "max_sigma_m": 0.5, "max_yaw_sigma_deg": 10.0,
+    "output": {"rate_hz": 10.0, "odometry": False, "converged_sigma_m": 0.5, "max_sigma_m": 2.0,
+               "max_yaw_sigma_deg": 10.0,
                "roll_pitch_sigma_deg": 2.0},
     "record": {"enabled": True, "dir": "logs", "path": None, "flush_period_s": 0.5},
 }
@@ -119,6 +120,7 @@ class OutputSection:
 
     rate_hz: float
     odometry: bool
+    converged_sigma_m: float
     max_sigma_m: float
     max_yaw_sigma_rad: float
     roll_pitch_sigma_rad: float
@@ -319,9 +321,13 @@ def parse_run_config(table: Mapping[str, Mapping[str, Any]]) -> RunConfig:
         seed=_int(fi["seed"], "filter.seed", 0, 2**63 - 1),
         overrides=overrides,
     )
+    if out["max_sigma_m"] < out["converged_sigma_m"]:
+        raise ConfigError(f"output.max_sigma_m ({out['max_sigma_m']!r}) must be ≥ output.converged_sigma_m "
+                          f"({out['converged_sigma_m']!r})")
     output = OutputSection(
         rate_hz=_real(out["rate_hz"], "output.rate_hz", 4.0, 50.0),
         odometry=_bool(out["odometry"], "output.odometry"),
+        converged_sigma_m=_real(out["converged_sigma_m"], "output.converged_sigma_m", 0.01, 100.0),
         max_sigma_m=_real(out["max_sigma_m"], "output.max_sigma_m", 0.01, 100.0),
         max_yaw_sigma_rad=math.radians(_real(out["max_yaw_sigma_deg"], "output.max_yaw_sigma_deg",
                                              0.01, 180.0)),

@@ -1,0 +1,183 @@
+"""``navfilter sim``: an emulated vehicle to run ``navfilter run`` against, without hardware.
+
+A Ping360 emulator (over a pseudo-terminal and/or UDP) and an ArduSub-like autopilot (over any
+pymavlink connection) are driven by one simulated scenario (:mod:`navfilter.runtime.vehiclesim`):
+the truth at wall-clock time ``t`` is the scenario's trajectory at ``t − t₀`` (``t₀``: when the
+emulators start). The autopilot keeps every VISION_POSITION_ESTIMATE it receives; at the end the
+command scores them against the truth at their arrival time (north-aligned NED, the map rotated by
+its heading, as the estimates are sent) and writes the figures as JSON.
+
+``--write-config FILE`` writes a run config for ``navfilter run`` that matches the scenario (map,
+mount, range, step, links): the emulators follow the protocols, so the same config with a real
+device path works on a vehicle.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from imu.emulator import AutopilotEmulator
+from imu.encode import ned_from_map
+from navfilter.runtime.vehiclesim import VehicleScenario
+from sonar.emulator import Ping360Emulator
+
+log = logging.getLogger(__name__)
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class VpeScore:
+    """VISION_POSITION_ESTIMATEs received against the truth at their arrival."""
+
+    n: int
+    rmse_m: float
+    p95_m: float
+    max_m: float
+    yaw_rmse_deg: float
+    first_s: float | None
+    rate_hz: float
+    max_gap_s: float
+    valid_covariance: bool
+    resets: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+def score_vpe(received: list[tuple[int, dict[str, Any]]], scenario: VehicleScenario, t0_ns: int,
+              t_end_ns: int) -> tuple[VpeScore, list[dict[str, float]]]:
+    """Horizontal error of each estimate against the truth at its arrival time."""
+    rows: list[dict[str, float]] = []
+    h = scenario.map_heading_rad
+    for t_rx, f in received:
+        k = scenario.trajectory.kinematics(t_rx - t0_ns)
+        north, east, yaw = ned_from_map(k.x_m, k.y_m, k.yaw_rad, h)
+        dyaw = math.degrees(math.remainder(f["yaw"] - yaw, 2 * math.pi))
+        rows.append({"t_s": (t_rx - t0_ns) / NS, "x": f["x"], "y": f["y"], "yaw": f["yaw"],
+                     "truth_x": north, "truth_y": east, "truth_yaw": yaw,
+                     "error_m": math.hypot(f["x"] - north, f["y"] - east), "yaw_error_deg": dyaw,
+                     "reset_counter": f.get("reset_counter", 0)})
+    if not rows:
+        return VpeScore(0, math.nan, math.nan, math.nan, math.nan, None, 0.0, math.inf, False, 0), rows
+    err = np.array([r["error_m"] for r in rows])
+    t = np.array([r["t_s"] for r in rows])
+    tail = (t_end_ns - t0_ns) / NS - t[-1]
+    gaps = np.diff(np.concatenate([t, [t[-1] + tail]]))
+    span = t[-1] - t[0]
+    ok_cov = all(_valid_covariance(f.get("covariance")) for _, f in received)
+    return VpeScore(
+        n=len(rows), rmse_m=float(np.sqrt(np.mean(err**2))), p95_m=float(np.percentile(err, 95)),
+        max_m=float(err.max()),
+        yaw_rmse_deg=float(np.sqrt(np.mean(np.array([r["yaw_error_deg"] for r in rows]) ** 2))),
+        first_s=float(t[0]), rate_hz=float((len(rows) - 1) / span) if span > 0 else 0.0,
+        max_gap_s=float(gaps.max()), valid_covariance=ok_cov,
+        resets=len({r["reset_counter"] for r in rows}) - 1,
+    ), rows
+
+
+def _valid_covariance(cov: Any) -> bool:
+    """21 finite floats whose 6×6 matrix (URT) is symmetric positive definite."""
+    if cov is None or len(cov) != 21 or not all(math.isfinite(c) for c in cov):
+        return False
+    m = np.zeros((6, 6))
+    m[np.triu_indices(6)] = cov
+    m = m + m.T - np.diag(np.diag(m))
+    return bool(np.all(np.linalg.eigvalsh(m) > 0))
+
+
+def run_config_table(scenario: VehicleScenario, *, sonar_device: str, mavlink: str) -> dict[str, Any]:
+    """A ``navfilter run`` config table matching ``scenario``."""
+    m = scenario.mount
+    return {
+        "map": {"polygon": scenario.pool.polygon_m.tolist(),
+                "obstacles": [s.tolist() for s in scenario.pool.obstacles_m],
+                "heading_deg": math.degrees(scenario.map_heading_rad)},
+        "sonar": {"device": sonar_device, "range_m": scenario.sonar.range_m,
+                  "step_grad": scenario.sonar.step_grad, "mount_yaw_deg": m.mount_yaw_deg,
+                  "clockwise": m.clockwise, "mount_xyz_m": list(m.mount_xyz_m),
+                  "speed_of_sound_m_s": scenario.sonar.speed_of_sound_m_s,
+                  **({"sector_grad": list(scenario.sector_grad)} if scenario.sector_grad else {})},
+        "mavlink": {"connection": mavlink},
+    }
+
+
+class EmulatedVehicle:
+    """Both emulators on one clock and one scenario."""
+
+    def __init__(self, scenario: VehicleScenario, seed: int, *, mavlink: str, mavlink1: bool = False
+                 ) -> None:
+        self.scenario = scenario
+        self.t0_ns = time.monotonic_ns()
+        ss_imu, ss_sonar, ss_bias = np.random.SeedSequence(seed).spawn(3)
+        imu = scenario.imu_config
+        if scenario.random_biases:
+            imu = imu.with_random_biases(np.random.default_rng(ss_bias))
+        traj = scenario.trajectory
+        t0 = self.t0_ns
+        self.autopilot = AutopilotEmulator(lambda t: traj.kinematics(t - t0), imu=imu,
+                                           rng=np.random.default_rng(ss_imu), connection=mavlink,
+                                           mavlink1=mavlink1)
+        self.sonar = Ping360Emulator(scenario.pool, lambda t: traj.pose(t - t0), sim=scenario.sonar,
+                                     mount=scenario.mount, rng=np.random.default_rng(ss_sonar))
+
+    def start(self, *, pty_link: str | None = None, udp: tuple[str, int] | None = None) -> int | None:
+        """Start the emulators; returns the sonar's UDP port when asked for one."""
+        port = None
+        if pty_link is not None:
+            self.sonar.serve_pty(pty_link)
+        if udp is not None:
+            port = self.sonar.serve_udp(*udp)
+        self.autopilot.start()
+        return port
+
+    def close(self) -> None:
+        self.autopilot.stop()
+        self.sonar.close()
+
+
+def simulate(scenario: VehicleScenario, seed: int, *, mavlink: str, duration_s: float,
+             pty_link: str | None, udp: tuple[str, int] | None, results: Path | None,
+             write_config: Path | None, config_mavlink: str | None, mavlink1: bool = False,
+             stop: threading.Event | None = None) -> VpeScore:
+    """``navfilter sim``: run the emulated vehicle for ``duration_s`` and score what it received."""
+    veh = EmulatedVehicle(scenario, seed, mavlink=mavlink, mavlink1=mavlink1)
+    port = veh.start(pty_link=pty_link, udp=udp)
+    try:
+        if write_config is not None:
+            device = pty_link if pty_link is not None else f"udp:{udp[0] if udp else '127.0.0.1'}:{port}"
+            table = run_config_table(scenario, sonar_device=device,
+                                     mavlink=config_mavlink or _peer_of(mavlink))
+            tmp = write_config.with_suffix(".tmp")
+            tmp.write_text(tomli_w.dumps(table))
+            tmp.replace(write_config)  # appears whole: a waiting test never reads half a file
+        log.info("emulated vehicle up: scenario %s seed %d, sonar %s, autopilot %s", scenario.name,
+                 seed, pty_link or f"udp port {port}", mavlink)
+        end = veh.t0_ns + round(duration_s * NS)
+        stop = stop or threading.Event()
+        while not stop.is_set() and time.monotonic_ns() < end:
+            stop.wait(0.2)
+        t_end = time.monotonic_ns()
+    finally:
+        veh.close()
+    score, rows = score_vpe(veh.autopilot.received_vpe, scenario, veh.t0_ns, t_end)
+    if results is not None:
+        results.write_text(json.dumps({"scenario": scenario.name, "seed": seed, "score": score.as_dict(),
+                                       "autopilot": veh.autopilot.counters, "sonar": veh.sonar.counters,
+                                       "vpe": rows}, indent=1))
+    return score
+
+
+def _peer_of(connection: str) -> str:
+    """The connection string the other end uses: udpout:H:P ↔ udpin:H:P, tcpin:H:P → tcp:H:P."""
+    kind, _, addr = connection.partition(":")
+    return {"udpout": "udpin", "udpin": "udpout", "tcpin": "tcp", "tcp": "tcpin"}.get(kind, kind) + ":" + addr

@@ -1,0 +1,307 @@
+"""``navfilter replay LOG.mcap``: re-run the pipeline on a log's raw bytes, and compare.
+
+The raw chunks (``/raw/sonar``, ``/raw/mavlink``) are fed to a fresh
+:class:`~navfilter.runtime.navigator.Navigator` in file order (the order the live loop processed
+them) with their recorded receipt times, so with the recorded config the estimates are the live
+run's, bit for bit. With another config (``--config``, ``--set``, ``--filter``) they are that
+config's answer on the same data. The replay writes a new log with its own outputs (and the
+original's ground truth, when there is one) to a temporary name, renamed only once complete:
+nothing half-written is left behind.
+
+Comparison: against the ground truth (``/truth/pose``, simulated runs) — horizontal RMSE, p95 and
+max of the fixed estimates, for the original run and the replay; else against the original run's
+estimates — how many are identical and by how much the others moved.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from navfilter.core.state import DIM, State
+from navfilter.fusion.pipeline import StepOutput
+from navfilter.runtime.live import RecordingHooks, run_metadata
+from navfilter.runtime.logfile import LogError, LogFile, LogReport
+from navfilter.runtime.navigator import Navigator
+from navfilter.runtime.recorder import Recorder
+from navfilter.runtime.runconfig import ConfigError, RunConfig, load_run_config, parse_run_config
+
+RAW_TOPICS = {"/raw/sonar": "sonar", "/raw/mavlink": "mavlink"}
+TRUTH_TOPIC = "/truth/pose"
+ESTIMATE_TOPIC = "/filter/estimate"
+
+
+class ReplayError(Exception):
+    """The log cannot be replayed (one line naming the file and the problem)."""
+
+
+@dataclass(frozen=True)
+class Track:
+    """Estimates over time: ``t_ns (n,)``, ``x (n, DIM)``, ``P (n, DIM, DIM)``, ``fixed (n,)``."""
+
+    t_ns: NDArray[np.int64]
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    fixed: NDArray[np.bool_]
+
+    @staticmethod
+    def of(rows: Sequence[tuple[int, Any, Any, bool]]) -> Track:
+        n = len(rows)
+        return Track(np.array([r[0] for r in rows], dtype=np.int64),
+                     np.array([r[1] for r in rows], dtype=np.float64).reshape(n, DIM),
+                     np.array([r[2] for r in rows], dtype=np.float64).reshape(n, DIM, DIM),
+                     np.array([r[3] for r in rows], dtype=bool))
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth samples: ``t_ns (n,)``, ``xy_m (n, 2)``, ``yaw_rad (n,)`` (map frame)."""
+
+    t_ns: NDArray[np.int64]
+    xy_m: NDArray[np.float64]
+    yaw_rad: NDArray[np.float64]
+
+    def at(self, t_ns: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Linear interpolation of the position, and of the unwrapped yaw, at ``t_ns``."""
+        x = np.interp(t_ns, self.t_ns, self.xy_m[:, 0])
+        y = np.interp(t_ns, self.t_ns, self.xy_m[:, 1])
+        yaw = np.interp(t_ns, self.t_ns, np.unwrap(self.yaw_rad))
+        return np.column_stack([x, y]), yaw
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """Errors of the fixed estimates against the truth."""
+
+    n: int
+    rmse_m: float
+    p95_m: float
+    max_m: float
+    yaw_rmse_deg: float
+    fixed_fraction: float
+
+    @staticmethod
+    def of(track: Track, truth: Truth, skip_s: float = 0.0) -> Accuracy:
+        inside = (track.t_ns >= truth.t_ns[0]) & (track.t_ns <= truth.t_ns[-1])
+        sel = track.fixed & inside
+        if skip_s > 0 and np.any(sel):
+            sel &= track.t_ns >= track.t_ns[sel][0] + round(skip_s * 1e9)
+        frac = float(np.mean(track.fixed[inside])) if np.any(inside) else 0.0
+        if not np.any(sel):
+            return Accuracy(0, math.nan, math.nan, math.nan, math.nan, frac)
+        xy, yaw = truth.at(track.t_ns[sel])
+        err = np.hypot(*(track.x[sel][:, [State.X, State.Y]] - xy).T)
+        dyaw = np.degrees(np.angle(np.exp(1j * (track.x[sel][:, State.YAW] - yaw))))
+        return Accuracy(int(sel.sum()), float(np.sqrt(np.mean(err**2))), float(np.percentile(err, 95)),
+                        float(err.max()), float(np.sqrt(np.mean(dyaw**2))), frac)
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay produced and how it compares (module docstring)."""
+
+    log_in: Path
+    log_out: Path | None
+    config: RunConfig
+    report: LogReport
+    replayed: Track
+    original: Track
+    truth: Truth | None
+    chunks: int
+    log_span_s: float
+    wall_s: float
+    counters: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def speed(self) -> float:
+        """Log time replayed per wall-clock second (× real time)."""
+        return self.log_span_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    def identical(self) -> bool:
+        """Same estimates as the original run, bit for bit."""
+        a, b = self.original, self.replayed
+        return (a.n == b.n and bool(np.array_equal(a.t_ns, b.t_ns)) and bool(np.array_equal(a.x, b.x))
+                and bool(np.array_equal(a.P, b.P)) and bool(np.array_equal(a.fixed, b.fixed)))
+
+    def summary(self) -> str:
+        """A few lines a person can read."""
+        r = self.report
+        lines = [f"replayed {self.log_in}: {self.chunks} raw chunks, {self.log_span_s:.1f} s of log in "
+                 f"{self.wall_s:.2f} s ({self.speed:.0f}× real time), filter {self.config.filter.type}, "
+                 f"extractor {self.config.filter.extractor}"]
+        if not r.complete or r.chunks_corrupt:
+            lines.append(f"damaged log: {'unfinished' if not r.complete else 'finished'}, "
+                         f"{r.chunks_corrupt} of {r.chunks} chunks corrupt, {r.bytes_lost} of "
+                         f"{r.bytes_total} bytes lost; recovered {r.messages} messages up to "
+                         f"{_s(r.last_log_time_ns)}")
+        if self.truth is not None:
+            for name, tr in (("original", self.original), ("replay", self.replayed)):
+                if tr.n == 0:
+                    continue
+                a = Accuracy.of(tr, self.truth)
+                lines.append(f"{name:>8} vs truth: RMSE {a.rmse_m:.3f} m, p95 {a.p95_m:.3f} m, max "
+                             f"{a.max_m:.3f} m, yaw RMSE {a.yaw_rmse_deg:.2f}° over {a.n} fixed "
+                             f"estimates ({100 * a.fixed_fraction:.0f} % of the time fixed)")
+        if self.original.n:
+            if self.identical():
+                lines.append(f"identical to the original run: {self.replayed.n} estimates, bit for bit")
+            else:
+                lines.append(self._difference())
+        if self.log_out is not None:
+            lines.append(f"new log: {self.log_out}")
+        return "\n".join(lines)
+
+    def _difference(self) -> str:
+        a, b = self.original, self.replayed
+        common, ia, ib = np.intersect1d(a.t_ns, b.t_ns, return_indices=True)
+        if common.size == 0:
+            return f"no estimate time in common with the original run ({a.n} vs {b.n} estimates)"
+        d = np.hypot(*(a.x[ia][:, [State.X, State.Y]] - b.x[ib][:, [State.X, State.Y]]).T)
+        same = int(np.sum(np.all(a.x[ia] == b.x[ib], axis=1)))
+        return (f"differs from the original run: {a.n} → {b.n} estimates, {common.size} at common "
+                f"times of which {same} identical; position moved by median {np.median(d):.3f} m, "
+                f"max {d.max():.3f} m")
+
+
+def _s(t_ns: int | None) -> str:
+    return "nothing" if t_ns is None else f"log time {t_ns / 1e9:.3f} s"
+
+
+def config_of(lf: LogFile, config_path: str | Path | None,
+              overrides: Mapping[tuple[str, str], Any]) -> RunConfig:
+    """The config to replay with: ``config_path``, else the one the log recorded; plus overrides."""
+    if config_path is not None:
+        return load_run_config(config_path, overrides)
+    text = lf.metadata.get("config", {}).get("toml")
+    if text is None:
+        raise ReplayError(f"{lf.path}: no recorded config (not a navfilter log?); give --config FILE")
+    try:
+        table: dict[str, dict[str, Any]] = {s: dict(t) for s, t in tomllib.loads(text).items()}
+    except tomllib.TOMLDecodeError as e:
+        raise ReplayError(f"{lf.path}: the recorded config is not valid TOML: {e}") from None
+    for (s, k), v in overrides.items():
+        table.setdefault(s, {})[k] = v
+    return parse_run_config(table)
+
+
+def read_track(lf: LogFile, topic: str = ESTIMATE_TOPIC) -> Track:
+    """The estimates recorded on ``topic``."""
+    rows = []
+    for m in lf.messages([topic]):
+        d = lf.decode_json(m)
+        rows.append((int(d["t_ns"]), d["x"], d["P"], bool(d["fixed"])))
+    return Track.of(rows)
+
+
+def read_truth(lf: LogFile) -> Truth | None:
+    """``/truth/pose`` samples, or None when the log has none."""
+    t, xy, yaw = [], [], []
+    for m in lf.messages([TRUTH_TOPIC]):
+        p = lf.decode_proto(m)
+        t.append(m.log_time_ns)
+        xy.append((p.pose.position.x, p.pose.position.y))
+        q = p.pose.orientation
+        yaw.append(2.0 * math.atan2(q.z, q.w))
+    if not t:
+        return None
+    return Truth(np.array(t, dtype=np.int64), np.array(xy, dtype=np.float64), np.array(yaw))
+
+
+def replay(log_in: str | Path, *, config_path: str | Path | None = None,
+           overrides: Mapping[tuple[str, str], Any] | None = None, log_out: str | Path | None = None,
+           progress: bool = False, on_output: Callable[[StepOutput], None] | None = None) -> ReplayResult:
+    """Re-run ``log_in`` (module docstring). ``log_out`` None: write no new log."""
+    try:
+        lf = LogFile.open(log_in)
+    except LogError as e:
+        raise ReplayError(str(e)) from None
+    with lf:
+        if "/raw/sonar" not in lf.topics:
+            raise ReplayError(f"{lf.path}: no sonar channel (/raw/sonar): nothing to replay")
+        cfg = config_of(lf, config_path, overrides or {})
+        tmp: Path | None = None
+        rec: Recorder | None = None
+        if log_out is not None:
+            out = Path(log_out)
+            tmp = out.with_name(out.name + ".part")
+            rec = Recorder(tmp, config_toml=cfg.to_toml(), overwrite=True,
+                           metadata={**run_metadata(cfg, "replay"), "replay_of": str(lf.path)})
+        rows: list[tuple[int, Any, Any, bool]] = []
+        hooks = RecordingHooks(rec, cfg) if rec is not None else None
+
+        def output(o: StepOutput) -> None:
+            rows.append((o.t_ns, o.belief.x, o.belief.P, o.fixed))
+            if hooks is not None:
+                hooks.output(o)
+            if on_output is not None:
+                on_output(o)
+
+        nav = Navigator(cfg, on_event=hooks.event if hooks else None, on_output=output)
+        started = time.perf_counter()
+        try:
+            t0, t1, chunks = _feed(lf, nav, rec, progress)
+            wall_s = time.perf_counter() - started
+            report = lf.report
+            original = read_track(lf)
+            truth = read_truth(lf)
+            if rec is not None:
+                if truth is not None:
+                    for i in range(truth.t_ns.shape[0]):
+                        rec.truth(int(truth.t_ns[i]), float(truth.xy_m[i, 0]), float(truth.xy_m[i, 1]),
+                                  float(truth.yaw_rad[i]))
+                rec.close()
+        except BaseException:
+            if rec is not None:
+                rec.close()
+            if tmp is not None:
+                tmp.unlink(missing_ok=True)
+            raise
+    if tmp is not None and log_out is not None:
+        os.replace(tmp, log_out)
+    span = (t1 - t0) / 1e9 if chunks else 0.0
+    return ReplayResult(Path(log_in), Path(log_out) if log_out else None, cfg, report, Track.of(rows),
+                        original, truth, chunks, span, wall_s, nav.counters)
+
+
+def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool) -> tuple[int, int, int]:
+    """Feed the raw chunks in file order; returns (first, last log time, chunks)."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="replay", unit="s of log", leave=False, total=None,
+                   bar_format="{desc}: {n:.0f} {unit} [{elapsed}, {rate_fmt}]")
+    t0 = t1 = shown = 0
+    n = 0
+    for m in lf.messages(RAW_TOPICS):
+        t = m.log_time_ns
+        if n == 0:
+            t0 = shown = t
+        source = RAW_TOPICS[m.topic]
+        if rec is not None:
+            rec.raw(source, t, m.data)  # type: ignore[arg-type]
+        nav.feed(source, t, m.data)  # type: ignore[arg-type]
+        n += 1
+        t1 = max(t1, t)
+        if bar is not None and t1 - shown >= 1_000_000_000:
+            bar.update((t1 - shown) / 1e9)
+            shown = t1
+    if bar is not None:
+        bar.close()
+    return t0, t1, n
+
+
+__all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth", "replay"]
