@@ -18,6 +18,8 @@ from typing import Any
 from imu.errors import ImuError
 from navfilter.runtime.config import ConfigError, pool_map_from, read_toml, sonar_mount_from
 from navfilter.runtime.fixreport import Pose2, format_table2, run_both
+from navfilter.runtime.logfile import LogError
+from navfilter.runtime.replay import ReplayError
 from navfilter.runtime.scenarios import SCENARIOS
 from sonar.errors import SonarError
 from sonar.geometry import SonarMount
@@ -79,14 +81,11 @@ def cmd_fix(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from navfilter.runtime import live  # I/O: links and recorder only when running
-    from navfilter.runtime.runconfig import load_run_config, parse_set
+    from navfilter.runtime.runconfig import load_run_config
 
-    overrides: dict[tuple[str, str], Any] = {}
-    for a in args.set or ():
-        s, k, v = parse_set(a)
-        overrides[(s, k)] = v
+    overrides = _overrides(args)
     flags = {("mavlink", "connection"): args.mavlink, ("sonar", "device"): args.sonar,
-             ("sonar", "baudrate"): args.baud, ("filter", "type"): args.filter}
+             ("sonar", "baudrate"): args.baud}
     overrides.update({k: v for k, v in flags.items() if v is not None})
     if args.record is not None:
         if args.record == "off":
@@ -95,6 +94,38 @@ def cmd_run(args: argparse.Namespace) -> int:
             overrides[("record", "path")] = args.record
     cfg = load_run_config(args.config, overrides)
     return live.run(cfg, duration_s=args.duration)
+
+
+def _overrides(args: argparse.Namespace) -> dict[tuple[str, str], Any]:
+    from navfilter.runtime.runconfig import parse_set
+
+    out: dict[tuple[str, str], Any] = {}
+    for a in args.set or ():
+        s, k, v = parse_set(a)
+        out[(s, k)] = v
+    if getattr(args, "filter", None) is not None:
+        out[("filter", "type")] = args.filter
+    return out
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from navfilter.runtime.replay import replay
+
+    out = args.out
+    if out is None:
+        stem = Path(args.log).name.removesuffix(".mcap")
+        out = str(Path(args.report or Path(args.log).parent) / f"{stem}-replay.mcap")
+    if args.report:
+        Path(args.report).mkdir(parents=True, exist_ok=True)
+    r = replay(args.log, config_path=args.config, overrides=_overrides(args),
+               log_out=None if out == "off" else out, progress=not args.quiet)
+    print(r.summary())
+    if args.report:
+        from navfilter.runtime.report import write_report
+
+        page = write_report(r, args.report)
+        print(f"report: {page}")
+    return 0
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -152,6 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: a signal)")
     r.set_defaults(func=cmd_run)
 
+    rp = sub.add_parser("replay", help="re-run the pipeline on a log's raw bytes; compare; report")
+    rp.add_argument("log", metavar="LOG.mcap")
+    rp.add_argument("--config", metavar="FILE", help="replay with this config instead of the recorded one")
+    rp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override any key")
+    rp.add_argument("--filter", choices=("ekf", "pf"), help="override filter.type")
+    rp.add_argument("--out", metavar="FILE|off", help="the new log (default LOG-replay.mcap beside the "
+                                                      "report or the log), or off")
+    rp.add_argument("--report", metavar="DIR", help="write PNG plots and an HTML page there")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_replay)
+
     e = sub.add_parser("sim", help="emulate a vehicle (Ping360 and ArduSub) driven by a scenario")
     e.add_argument("--scenario", default="lawnmower", help="vehicle scenario (default lawnmower)")
     e.add_argument("--seed", type=int, default=0)
@@ -174,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except (ConfigError, UsageError, SonarError, ImuError, OSError) as e:
+    except (ConfigError, UsageError, SonarError, ImuError, OSError, ReplayError, LogError) as e:
         print(f"navfilter: error: {e}", file=sys.stderr)
         return 2
 

@@ -6,10 +6,10 @@ bytes, feeds the :class:`~navfilter.runtime.navigator.Navigator` and sends the e
 here blocks on a device: a dead link only means that its chunks stop coming.
 
 Sending (``[output]``): VISION_POSITION_ESTIMATE (and ODOMETRY if asked) at ``rate_hz``,
-phase-locked to the sonar: a send falls due ``1/rate_hz`` after the previous one, but is brought
-forward by up to ``LEAD`` of the period to go out at once after a ping, so that a sonar update
-reaches the autopilot without waiting for the next tick. When the estimate is not valid nothing is
-sent (:meth:`Navigator.valid`).
+phase-locked to the sonar (:class:`~navfilter.runtime.navigator.SendSchedule`): a send falls due
+``1/rate_hz`` after the previous one, but is brought forward by up to 30 % of the period to go out
+at once after a ping, so that a sonar update reaches the autopilot without waiting for the next
+tick. When the estimate is not valid nothing is sent (:meth:`Navigator.valid`).
 
 Shutdown: SIGINT or SIGTERM stop the loop; the links are stopped and the log finished. A SIGKILL
 leaves a log whose chunks up to the last flush (``record.flush_period_s``) are complete.
@@ -29,7 +29,7 @@ from typing import Any
 
 from imu.link import LinkConfig, MavlinkLink
 from navfilter.fusion.pipeline import StepOutput
-from navfilter.runtime.navigator import Navigator, Source
+from navfilter.runtime.navigator import Navigator, SendSchedule, Source
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig
 from sonar.device import DeviceConfig, Ping360Link, ScanSettings
@@ -37,8 +37,6 @@ from sonar.ping import Ping
 
 log = logging.getLogger(__name__)
 
-LEAD = 0.3
-"""Fraction of the send period by which a send may come early to follow a ping at once."""
 STATUS_PERIOD_S = 10.0
 
 
@@ -116,9 +114,9 @@ class LiveRun:
                                  clock=clock)
         self.mavlink = MavlinkLink(link_config(cfg), lambda t, d: self.queue.put(("mavlink", t, d)),
                                    clock=clock)
+        self.schedule = SendSchedule(cfg.output.rate_hz)
         self.sent = 0
         self.send_failures = 0
-        self.last_send_ns: int | None = None
 
     def start(self) -> None:
         """Open both links (a bad port fails here, with one line) and record the map."""
@@ -133,40 +131,34 @@ class LiveRun:
 
     def run(self, duration_s: float | None = None) -> None:
         """Loop until stopped (signal, :meth:`stop`) or ``duration_s`` has passed."""
-        period_ns = round(1e9 / self.cfg.output.rate_hz)
         t_end = None if duration_s is None else self.clock() + round(duration_s * 1e9)
         next_status = self.clock() + round(STATUS_PERIOD_S * 1e9)
         while not self.stop_event.is_set():
             now = self.clock()
             if t_end is not None and now >= t_end:
                 break
-            due = period_ns if self.last_send_ns is None else self.last_send_ns + period_ns - now
             try:
-                source, t_ns, data = self.queue.get(timeout=max(0.0, min(due, 200_000_000)) / 1e9)
+                source, t_ns, data = self.queue.get(timeout=min(self.schedule.wait_s(now), 0.2))
             except queue.Empty:
-                self._maybe_send(self.clock(), period_ns, after_ping=False)
+                self._maybe_send(self.clock(), after_ping=False)
                 continue
             if self.recorder is not None:
                 self.recorder.raw(source, t_ns, data)
             fed = self.nav.feed(source, t_ns, data)
             now = self.clock()
-            self._maybe_send(now, period_ns, after_ping=bool(fed.pings))
+            self._maybe_send(now, after_ping=bool(fed.pings))
             if self.recorder is not None:
                 self.recorder.maybe_flush(t_ns)
             if now >= next_status:
                 next_status = now + round(STATUS_PERIOD_S * 1e9)
                 log.info("status: sent %d VPE, %s", self.sent, self.status_line())
 
-    def _maybe_send(self, now: int, period_ns: int, after_ping: bool) -> None:
-        if self.last_send_ns is not None:
-            since = now - self.last_send_ns
-            if since < period_ns * ((1.0 - LEAD) if after_ping else 1.0):
-                return
+    def _maybe_send(self, now: int, after_ping: bool) -> None:
+        if not self.schedule.due(now, after_ping):
+            return
         fields = self.nav.vision_position_estimate(now)
         if fields is None:
-            self.last_send_ns = now  # keep the cadence while there is nothing to send
             return
-        self.last_send_ns = now
         if self.mavlink.send_vision_position_estimate(fields):
             self.sent += 1
             if self.recorder is not None:
@@ -175,8 +167,8 @@ class LiveRun:
             self.send_failures += 1
         if self.cfg.output.odometry:
             odo = self.nav.odometry(now)
-            if odo is not None:
-                self.mavlink.send_odometry(odo)
+            if odo is not None and self.mavlink.send_odometry(odo) and self.recorder is not None:
+                self.recorder.odometry(now, odo)
 
     def status_line(self) -> str:
         """The counters that matter, and the links' non-zero ones."""

@@ -47,6 +47,32 @@ STALE_S = 1.0
 _XYY = [State.X, State.Y, State.YAW]
 
 
+class SendSchedule:
+    """When to send: every ``1/rate_hz``, but up to ``lead`` of the period early right after a
+    ping, so that a sonar update reaches the autopilot at once (``navfilter.runtime.live``)."""
+
+    def __init__(self, rate_hz: float, lead: float = 0.3) -> None:
+        self.period_ns = round(1e9 / rate_hz)
+        self.lead = lead
+        self.last_ns: int | None = None
+
+    def due(self, now_ns: int, after_ping: bool) -> bool:
+        """Whether a send is due at ``now_ns``; if so, it counts as done (the cadence is kept
+        even when there is nothing valid to send)."""
+        if self.last_ns is not None:
+            wait = self.period_ns * ((1.0 - self.lead) if after_ping else 1.0)
+            if now_ns - self.last_ns < wait:
+                return False
+        self.last_ns = now_ns
+        return True
+
+    def wait_s(self, now_ns: int) -> float:
+        """Seconds until the next send falls due without a ping."""
+        if self.last_ns is None:
+            return self.period_ns / 1e9
+        return max(0.0, (self.last_ns + self.period_ns - now_ns) / 1e9)
+
+
 def build_pipeline(cfg: RunConfig) -> NavigationPipeline:
     """The fusion pipeline the config asks for (EKF, or PF with ``filter.particles``)."""
     pc = cfg.pipeline_config()
