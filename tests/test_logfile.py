@@ -439,8 +439,14 @@ def test_an_unchunked_mcap_gives_every_whole_message_before_a_cut(tmp_path: Path
         cid = w.register_channel("/thing", "json", sid)
         for i in range(40):
             w.add_message(cid, i * MS, b'{"i":%d}' % i, i * MS, i)
+            if i == 30:  # a private record (opcode 0x80-0xFF) of the writing program
+                f.write(b"\x90" + struct.pack("<Q", 5) + b"hello")
         w.finish()
     data = path.read_bytes()
+    full = LogFile.open(path)
+    assert [full.decode_json(m)["i"] for m in full.messages()] == list(range(40))
+    assert full.report.complete and full.report.bytes_lost == 0 and len(full.report.problems) == 1
+    assert "private record opcode 0x90" in full.report.problems[0]
     ends = []
     pos = 8
     while True:

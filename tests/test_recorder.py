@@ -585,3 +585,24 @@ def test_display_period_zero_draws_every_estimate(tmp_path: Path) -> None:
             rec.estimate(StepOutput(i * MS, dataclasses.replace(b, t_ns=i * MS), (), True), 0.0)
     counts = rec.topic_counts
     assert counts["/filter/estimate"] == counts["/filter/pose"] == counts["/filter/pose_cov"] == 20
+
+
+NO_ROOM = r"""
+import resource, signal, sys
+from navfilter.runtime.recorder import Recorder, RecorderError
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (64, 64))   # not even the header and metadata fit
+try:
+    Recorder(sys.argv[1], config_toml="x = 1\n" * 100, metadata={})
+except RecorderError as e:
+    print(e)
+"""
+
+
+def test_a_log_that_cannot_even_start_is_refused_and_removed(tmp_path: Path) -> None:
+    path = tmp_path / "noroom.mcap"
+    r = subprocess.run([sys.executable, "-c", NO_ROOM, str(path)], capture_output=True, text=True,
+                       timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"cannot write log {path}") and r.stdout.count("\n") == 1
+    assert not path.exists()

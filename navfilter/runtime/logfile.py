@@ -38,6 +38,7 @@ import logging
 import mmap
 import os
 import struct
+import threading
 import zlib
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass
@@ -221,6 +222,11 @@ def _chunk_layout(buf: Any, pos: int, size: int) -> tuple[int, int, int, int, by
     return t0, t1, usize, crc, compression, off, dlen
 
 
+_local = threading.local()
+"""One zstd decompressor per thread, made on first use: a new one per chunk costs as much as
+decompressing a small chunk, and one decompressor must not be shared between threads."""
+
+
 def _decompress(compression: bytes, data: bytes, usize: int) -> bytes:
     if usize > _MAX_UNCOMPRESSED:
         raise _Damaged(f"claims {usize} bytes uncompressed")
@@ -228,9 +234,12 @@ def _decompress(compression: bytes, data: bytes, usize: int) -> bytes:
         return data
     try:
         if compression == b"zstd":
-            import zstandard
+            dctx = getattr(_local, "zstd", None)
+            if dctx is None:
+                import zstandard
 
-            return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=usize))
+                dctx = _local.zstd = zstandard.ZstdDecompressor()
+            return bytes(dctx.decompress(data, max_output_size=usize))
         import lz4.frame
 
         return bytes(lz4.frame.decompress(data))
@@ -272,6 +281,7 @@ class LogFile:
         self._lost = 0
         self._damaged_chunks = 0   # chunk records whose header was damaged (skipped in pass 1)
         self._seen_chunk = False
+        self._private_records = 0
         self._problems: list[str] = []
         self._complete = False
         self._report: LogReport | None = None
@@ -473,8 +483,15 @@ class LogFile:
             return True
         elif (op == _OP_SUMMARY_OFFSET and length != 17) or (op == _OP_DATA_END and length != 4):
             raise _Damaged(f"{_OP_NAMES[op]} of {length} bytes")
+        elif op >= 0x80 and not self.is_navfilter_log:
+            # The spec leaves 0x80-0xFF to private records of other programs: skipped, not damage.
+            # (navfilter writes none, so in our logs such a byte is a damaged opcode, below.)
+            if not self._private_records:
+                self._problem(f"private record opcode 0x{op:02x} at offset {pos} skipped "
+                              "(a record of the writing program that this reader does not know)")
+            self._private_records += 1
         elif op not in _KNOWN_OPS:
-            # Not an MCAP record we know: skipped by its length, but its bytes count as unread.
+            # Not an MCAP record: skipped by its length, but its bytes count as unread.
             self._lose(pos, end, f"unknown record opcode 0x{op:02x} at offset {pos} "
                        f"({end - pos} bytes) skipped")
         return False

@@ -525,7 +525,11 @@ class Recorder:
             self._writer.add_metadata("config", {"toml": config_toml})
             self._file.flush()
         except OSError as e:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:
+                pass  # the buffered rest fails the same way; the file goes anyway
+            self.path.unlink(missing_ok=True)  # nothing half-written is left behind
             raise RecorderError(f"cannot write log {self.path}: {e.strerror or e}") from None
         self._fsync_stop = False
         self._fsync_wanted: threading.Event | None = threading.Event() if fsync else None
@@ -658,9 +662,10 @@ class Recorder:
                 self._warn_once("fsync", "fsync of %s failed: %s", self.path, e)
 
     def _fail(self, e: OSError) -> None:
-        self._failed = True
         self._counters["write_errors"] += 1
-        log.error("recording to %s failed, later messages are dropped: %s", self.path, e)
+        if not self._failed:
+            log.error("recording to %s failed, later messages are dropped: %s", self.path, e)
+        self._failed = True
 
     def _warn_once(self, key: str, msg: str, *args: object) -> None:
         if key not in self._warned:
