@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from navfilter.core.measurement import UpdateReport
 from navfilter.core.state import DIM, State
 from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.live import RecordingHooks, run_metadata
@@ -124,6 +125,8 @@ class ReplayResult:
     log_span_s: float
     wall_s: float
     counters: Mapping[str, Any] = field(default_factory=dict)
+    reports: tuple[UpdateReport, ...] = ()
+    """The replay's update reports, in output order (what ``/filter/updates`` of the new log holds)."""
 
     @property
     def speed(self) -> float:
@@ -240,10 +243,12 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
             rec = Recorder(tmp, config_toml=cfg.to_toml(), overwrite=True,
                            metadata={**run_metadata(cfg, "replay"), "replay_of": str(lf.path)})
         rows: list[tuple[int, Any, Any, bool]] = []
+        reports: list[UpdateReport] = []
         hooks = RecordingHooks(rec, cfg) if rec is not None else None
 
         def output(o: StepOutput) -> None:
             rows.append((o.t_ns, o.belief.x, o.belief.P, o.fixed))
+            reports.extend(o.reports)
             if hooks is not None:
                 hooks.output(o)
             if on_output is not None:
@@ -273,7 +278,7 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
         os.replace(tmp, log_out)
     span = (t1 - t0) / 1e9 if chunks else 0.0
     return ReplayResult(Path(log_in), Path(log_out) if log_out else None, cfg, report, Track.of(rows),
-                        original, truth, chunks, span, wall_s, nav.counters)
+                        original, truth, chunks, span, wall_s, nav.counters, tuple(reports))
 
 
 def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool) -> tuple[int, int, int]:
