@@ -155,6 +155,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from navfilter.runtime.tune import TuneError, tune  # optuna and Dask only when tuning
+
+    try:
+        r = tune(args.logs, trials=args.trials, workers=args.workers, scheduler=args.scheduler,
+                 space=args.params, out_dir=args.out, seed=args.seed, holdout=args.holdout or (),
+                 fixed=_overrides(args), in_flight=args.in_flight, objective=args.objective)
+    except TuneError as e:
+        raise UsageError(str(e)) from None
+    print(r.summary())
+    print(f"results in {r.out_dir}: trials.csv, tune.png, best.toml, summary.json "
+          f"({r.wall_s:.1f} s, of which trials {r.trials_wall_s:.1f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="navfilter", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,6 +223,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config-mavlink", metavar="CONN",
                    help="mavlink.connection written to the config (default: the peer of --mavlink)")
     e.set_defaults(func=cmd_sim)
+
+    t = sub.add_parser("tune", help="search [filter] parameters on logs (optuna), trials in parallel (Dask)")
+    t.add_argument("logs", nargs="+", metavar="LOG.mcap", help="logs to tune on (RMSE vs their ground truth)")
+    t.add_argument("--trials", type=int, required=True, metavar="N", help="number of trials")
+    t.add_argument("--workers", type=int, metavar="K",
+                   help="local Dask cluster of K worker processes (default: one per CPU)")
+    t.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="use an existing Dask cluster; its workers must see the logs at the same paths")
+    t.add_argument("--params", metavar="FILE|ekf|pf",
+                   help="search space: a TOML file or a built-in one (default: the logs' filter type)")
+    t.add_argument("--out", metavar="DIR", default="tune-out",
+                   help="trials.csv, tune.png, best.toml, summary.json (default tune-out)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler (default 0)")
+    t.add_argument("--holdout", nargs="+", metavar="LOG.mcap", help="logs to check the best config on")
+    t.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="a fixed override for every trial (e.g. filter.type=pf)")
+    t.add_argument("--in-flight", type=int, metavar="W",
+                   help="trials asked and not yet told (default max(4, 2 x worker threads))")
+    t.add_argument("--objective", choices=("auto", "rmse", "nis"), default="auto",
+                   help="rmse vs ground truth, nis consistency, or auto (rmse when every log has truth)")
+    t.set_defaults(func=cmd_tune)
     return p
 
 
