@@ -395,6 +395,7 @@ class TuneResult:
     fixed: Mapping[tuple[str, str], Any]
     baseline: tuple[LogScore, ...]
     baseline_value: float
+    baseline_params: Mapping[str, Any]
     rows: tuple[TrialRow, ...]
     best: TrialRow
     holdout: tuple[str, ...]
@@ -561,6 +562,7 @@ def tune(logs: Sequence[str | Path], *, trials: int, workers: int | None = None,
     if not params:
         raise TuneError("the search space is empty")
     names = [p.name for p in params]
+    current = {p.name: current_value(cfgs[0], p.name) for p in params}
     if len(set(names)) != len(names):
         raise TuneError(f"the search space names a parameter twice: {names}")
     for p in params:  # both ends (or every choice) must make a valid config for every log
@@ -593,7 +595,7 @@ def tune(logs: Sequence[str | Path], *, trials: int, workers: int | None = None,
             obj = Objective(mode, tuple(s.fixed_fraction for s in baseline))
             base_value = obj.of(baseline)
             say(f"objective ({mode}): {obj.describe()}")
-            say(f"baseline (recorded config): objective {base_value:.4f}; "
+            say(f"baseline (recorded config: {_fmt_params(current)}): objective {base_value:.4f}; "
                 + "; ".join(f"{Path(s.log).name} {_short(obj, s)}" for s in baseline))
             say(_header(train))
             t_trials = time.perf_counter()
@@ -611,7 +613,8 @@ def tune(logs: Sequence[str | Path], *, trials: int, workers: int | None = None,
                 scores = _gather(client, [(p, fixed) for p in hold] + [(p, best_over) for p in hold],
                                  "hold-out")
                 hd, hb = tuple(scores[:len(hold)]), tuple(scores[len(hold):])
-        result = TuneResult(train, params, obj, fixed, baseline, base_value, tuple(rows), best, hold, hd, hb,
+        result = TuneResult(train, params, obj, fixed, baseline, base_value, current, tuple(rows), best,
+                            hold, hd, hb,
                             staging.out if staging else None, threads, window,
                             time.perf_counter() - started, trials_wall_s)
         if staging is not None:
@@ -622,6 +625,13 @@ def tune(logs: Sequence[str | Path], *, trials: int, workers: int | None = None,
         if staging is not None:
             staging.discard()
         raise
+
+
+def current_value(cfg: RunConfig, name: str) -> Any:
+    """The value of ``[filter]`` key ``name`` in ``cfg`` (defaults filled in)."""
+    if name in DEFAULTS["filter"]:
+        return getattr(cfg.filter, name)
+    return getattr(cfg.pipeline_config(), name)
 
 
 def _baseline(client: Any, logs: Sequence[str], fixed: Mapping[tuple[str, str], Any],
@@ -749,6 +759,7 @@ def _write_outputs(r: TuneResult, st: _Staging, best_over: Mapping[tuple[str, st
     summary = {
         "logs": list(r.logs), "holdout": list(r.holdout), "objective": r.objective.mode,
         "objective_definition": r.objective.describe(), "baseline_value": r.baseline_value,
+        "baseline_params": dict(r.baseline_params),
         "best_trial": r.best.number, "best_value": r.best.value, "best_params": dict(r.best.params),
         "baseline": [dataclasses.asdict(s) for s in r.baseline],
         "best": [dataclasses.asdict(s) for s in r.best.scores],
@@ -804,6 +815,11 @@ def _plot(r: TuneResult, path: Path) -> None:
         best = x.number == r.best.number
         ax3.plot(xs, ys, color="tab:red" if best else cm.viridis(norm(x.value)), lw=2.5 if best else 0.9,
                  alpha=1.0 if best else 0.6, zorder=3 if best else 2)
+    inside = [(i, p.unit(r.baseline_params[p.name])) for i, p in enumerate(r.space)
+              if p.kind == "choice" or p.low <= r.baseline_params[p.name] <= p.high]
+    if inside:
+        ax3.plot(*zip(*inside, strict=True), "k--", lw=1.5, zorder=4, label="recorded config")
+        ax3.legend(fontsize=8, loc="upper right")
     ax3.set_xticks(xs, [p.name for p in r.space], rotation=35, ha="right", fontsize=8)
     ax3.set(ylim=(-0.05, 1.05), ylabel="position in range (log where log)",
             title="parallel coordinates (red: best; colour: objective)")
