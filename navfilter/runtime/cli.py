@@ -170,6 +170,22 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import_pingviewer(args: argparse.Namespace) -> int:
+    """A Ping Viewer recording → a navfilter log (sonar only), optionally with its report."""
+    from navfilter.runtime.pvimport import import_pingviewer  # I/O: only when importing
+
+    summary = import_pingviewer(args.bin, args.out, config_path=args.config)
+    print(summary.line())
+    if args.report:
+        from navfilter.runtime.report import ReportError, write_report_for_log
+
+        try:
+            print(f"report: {write_report_for_log(summary.out, args.report)}")
+        except ReportError as e:
+            raise UsageError(str(e)) from None
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="navfilter", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,6 +224,17 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--report", metavar="DIR", help="write PNG plots and an HTML page there")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=cmd_replay)
+
+    pv = sub.add_parser("import-pingviewer", help="convert a Ping Viewer .bin recording into a navfilter "
+                                                  "log (sonar only)")
+    pv.add_argument("bin", metavar="FILE.bin")
+    pv.add_argument("--out", metavar="LOG.mcap", help="the log to write (default FILE.mcap in the current "
+                                                      "directory)")
+    pv.add_argument("--config", metavar="FILE", help="run config with the pool's [map] and the [sonar] "
+                                                     "mount (default: a placeholder map)")
+    pv.add_argument("--report", metavar="DIR", help="also write the log's report (sonar turns, both "
+                                                    "extractors) there")
+    pv.set_defaults(func=cmd_import_pingviewer)
 
     e = sub.add_parser("sim", help="emulate a vehicle (Ping360 and ArduSub) driven by a scenario")
     e.add_argument("--scenario", default="lawnmower", help="vehicle scenario (default lawnmower)")
