@@ -8,6 +8,7 @@ autopilot) to run it against (:mod:`navfilter.runtime.emulate`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import sys
@@ -142,13 +143,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
         udp = (host, int(port))
     try:
         scenario = get_scenario(args.scenario)
+        faults = emulate.Fault.parse(args.faults or "")
     except KeyError as e:
         raise UsageError(str(e.args[0])) from None
+    except ValueError as e:
+        raise UsageError(f"--faults: {e}") from None
+    if args.ping_interval_s is not None:
+        scenario = dataclasses.replace(scenario, sonar=dataclasses.replace(
+            scenario.sonar, ping_interval_s=args.ping_interval_s))
     score = emulate.simulate(
         scenario, args.seed, mavlink=args.mavlink, duration_s=args.duration,
         pty_link=args.sonar_pty, udp=udp, results=Path(args.results) if args.results else None,
         write_config=Path(args.write_config) if args.write_config else None,
-        config_mavlink=args.config_mavlink, mavlink1=args.mavlink1)
+        config_mavlink=args.config_mavlink, mavlink1=args.mavlink1, faults=faults)
     print(f"received {score.n} VISION_POSITION_ESTIMATE: horizontal RMSE {score.rmse_m:.3f} m, "
           f"p95 {score.p95_m:.3f} m, max {score.max_m:.3f} m, yaw RMSE {score.yaw_rmse_deg:.2f}°, "
           f"first at {score.first_s} s, {score.rate_hz:.1f} Hz, largest gap {score.max_gap_s:.2f} s")
@@ -249,6 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--write-config", metavar="FILE", help="write a matching run config for navfilter run")
     e.add_argument("--config-mavlink", metavar="CONN",
                    help="mavlink.connection written to the config (default: the peer of --mavlink)")
+    e.add_argument("--faults", metavar="SPEC", help="scheduled faults, e.g. unplug@20+5,silence@30+10,"
+                                                    "garbage-sonar@15+3,garbage-mavlink@16+3")
+    e.add_argument("--ping-interval-s", type=float, metavar="S",
+                   help="time per ping (default: the device's, from range and step)")
     e.set_defaults(func=cmd_sim)
 
     t = sub.add_parser("tune", help="search [filter] parameters on logs (optuna), trials in parallel (Dask)")

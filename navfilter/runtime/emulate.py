@@ -95,6 +95,45 @@ def _valid_covariance(cov: Any) -> bool:
     return bool(np.all(np.linalg.eigvalsh(m) > 0))
 
 
+FAULTS = ("unplug", "silence", "garbage-sonar", "garbage-mavlink")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A scheduled fault: ``kind`` at ``at_s`` (s after the start) for ``for_s`` seconds.
+
+    ``unplug``: the Ping360's port vanishes (pty removed, UDP unanswered), then comes back;
+    ``silence``: the autopilot sends nothing at all; ``garbage-sonar`` / ``garbage-mavlink``: junk
+    bytes (random, plus a fake frame start with an absurd length) before the next frame, ``for_s``
+    times in a row.
+    """
+
+    kind: str
+    at_s: float
+    for_s: float
+
+    @staticmethod
+    def parse(spec: str) -> tuple[Fault, ...]:
+        """``"unplug@20+5,silence@30+10,garbage-sonar@15+3"`` → faults (ValueError naming the bad one)."""
+        out = []
+        for item in filter(None, (x.strip() for x in spec.split(","))):
+            kind, _, when = item.partition("@")
+            at, _, dur = when.partition("+")
+            try:
+                f = Fault(kind, float(at), float(dur or 1.0))
+            except ValueError:
+                raise ValueError(f"bad fault {item!r}: expected KIND@START_S+DURATION_S") from None
+            if kind not in FAULTS or not (f.at_s >= 0 and f.for_s > 0):
+                raise ValueError(f"bad fault {item!r}: kinds are {', '.join(FAULTS)}")
+            out.append(f)
+        return tuple(sorted(out, key=lambda f: f.at_s))
+
+
+def _junk(rng: np.random.Generator, prefix: bytes) -> bytes:
+    """Random bytes with a fake frame start claiming a huge payload (parsers must resync)."""
+    return prefix + bytes(rng.integers(0, 256, 200, dtype=np.uint8))
+
+
 def run_config_table(scenario: VehicleScenario, *, sonar_device: str, mavlink: str) -> dict[str, Any]:
     """A ``navfilter run`` config table matching ``scenario``."""
     m = scenario.mount
@@ -148,7 +187,7 @@ class EmulatedVehicle:
 def simulate(scenario: VehicleScenario, seed: int, *, mavlink: str, duration_s: float,
              pty_link: str | None, udp: tuple[str, int] | None, results: Path | None,
              write_config: Path | None, config_mavlink: str | None, mavlink1: bool = False,
-             stop: threading.Event | None = None) -> VpeScore:
+             faults: tuple[Fault, ...] = (), stop: threading.Event | None = None) -> VpeScore:
     """``navfilter sim``: run the emulated vehicle for ``duration_s`` and score what it received."""
     veh = EmulatedVehicle(scenario, seed, mavlink=mavlink, mavlink1=mavlink1)
     port = veh.start(pty_link=pty_link, udp=udp)
@@ -164,14 +203,36 @@ def simulate(scenario: VehicleScenario, seed: int, *, mavlink: str, duration_s: 
                  seed, pty_link or f"udp port {port}", mavlink)
         end = veh.t0_ns + round(duration_s * NS)
         stop = stop or threading.Event()
+        pending = list(faults)
+        replug_at: float | None = None
+        junk_rng = np.random.default_rng(seed + 1)
         while not stop.is_set() and time.monotonic_ns() < end:
-            stop.wait(0.2)
+            now_s = (time.monotonic_ns() - veh.t0_ns) / NS
+            if replug_at is not None and now_s >= replug_at:
+                veh.sonar.replug()
+                replug_at = None
+                log.info("fault over: sonar plugged back at %.1f s", now_s)
+            while pending and pending[0].at_s <= now_s:
+                f = pending.pop(0)
+                log.info("fault: %s at %.1f s for %.1f s", f.kind, now_s, f.for_s)
+                if f.kind == "unplug":
+                    veh.sonar.unplug()
+                    replug_at = now_s + f.for_s
+                elif f.kind == "silence":
+                    veh.autopilot.silence(f.for_s)
+                else:
+                    prefix = b"BR\xff\xff" if f.kind == "garbage-sonar" else b"\xfd\xff\x00\x00"
+                    target = veh.sonar if f.kind == "garbage-sonar" else veh.autopilot
+                    for _ in range(max(1, round(f.for_s))):
+                        target.inject_garbage(_junk(junk_rng, prefix))
+            stop.wait(0.1)
         t_end = time.monotonic_ns()
     finally:
         veh.close()
     score, rows = score_vpe(veh.autopilot.received_vpe, scenario, veh.t0_ns, t_end)
     if results is not None:
         results.write_text(json.dumps({"scenario": scenario.name, "seed": seed, "score": score.as_dict(),
+                                       "faults": [vars(f) for f in faults],
                                        "autopilot": veh.autopilot.counters, "sonar": veh.sonar.counters,
                                        "vpe": rows}, indent=1))
     return score

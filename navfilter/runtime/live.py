@@ -5,11 +5,10 @@ Threads: the Ping360 link and the MAVLink link each read in their own thread and
 bytes, feeds the :class:`~navfilter.runtime.navigator.Navigator` and sends the estimate. Nothing
 here blocks on a device: a dead link only means that its chunks stop coming.
 
-Sending (``[output]``): VISION_POSITION_ESTIMATE (and ODOMETRY if asked) at ``rate_hz``,
-phase-locked to the sonar (:class:`~navfilter.runtime.navigator.SendSchedule`): a send falls due
-``1/rate_hz`` after the previous one, but is brought forward by up to 30 % of the period to go out
-at once after a ping, so that a sonar update reaches the autopilot without waiting for the next
-tick. When the estimate is not valid nothing is sent (:meth:`Navigator.valid`).
+Sending (``[output]``): VISION_POSITION_ESTIMATE (and ODOMETRY if asked) at about ``rate_hz``,
+right after the pings (:class:`~navfilter.runtime.navigator.SendSchedule`), so that a sonar update
+reaches the autopilot at once. When the estimate is not valid nothing is sent
+(:meth:`Navigator.valid`).
 
 Shutdown: SIGINT or SIGTERM stop the loop; the links are stopped and the log finished. A SIGKILL
 leaves a log whose chunks up to the last flush (``record.flush_period_s``) are complete.

@@ -48,8 +48,13 @@ _XYY = [State.X, State.Y, State.YAW]
 
 
 class SendSchedule:
-    """When to send: every ``1/rate_hz``, but up to ``lead`` of the period early right after a
-    ping, so that a sonar update reaches the autopilot at once (``navfilter.runtime.live``)."""
+    """When to send, at about ``rate_hz`` and right after pings (``navfilter.runtime.live``).
+
+    A send right after a ping is due once ``(1 − lead)/rate_hz`` has passed since the last one; any
+    other event makes it due after ``(1 + lead)/rate_hz``. So with the sonar pinging the sends
+    follow the pings at once (a sonar update reaches the autopilot without waiting for a tick), and
+    without it they keep coming at ``rate_hz/(1 + lead)`` (7.7 Hz for 10 Hz: ArduSub wants ≥ 4).
+    """
 
     def __init__(self, rate_hz: float, lead: float = 0.3) -> None:
         self.period_ns = round(1e9 / rate_hz)
@@ -60,17 +65,17 @@ class SendSchedule:
         """Whether a send is due at ``now_ns``; if so, it counts as done (the cadence is kept
         even when there is nothing valid to send)."""
         if self.last_ns is not None:
-            wait = self.period_ns * ((1.0 - self.lead) if after_ping else 1.0)
+            wait = self.period_ns * ((1.0 - self.lead) if after_ping else (1.0 + self.lead))
             if now_ns - self.last_ns < wait:
                 return False
         self.last_ns = now_ns
         return True
 
     def wait_s(self, now_ns: int) -> float:
-        """Seconds until the next send falls due without a ping."""
+        """Seconds until a send falls due without a ping."""
         if self.last_ns is None:
-            return self.period_ns / 1e9
-        return max(0.0, (self.last_ns + self.period_ns - now_ns) / 1e9)
+            return 0.0
+        return max(0.0, (self.last_ns + self.period_ns * (1.0 + self.lead) - now_ns) / 1e9)
 
 
 def build_pipeline(cfg: RunConfig) -> NavigationPipeline:

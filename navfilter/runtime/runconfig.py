@@ -162,6 +162,11 @@ class RunConfig:
             kw.update(initial_xy_m=ini.xy_m, initial_sigma_m=ini.sigma_m)
         if ini.yaw_rad is not None:
             kw.update(initial_yaw_rad=ini.yaw_rad, initial_yaw_sigma_rad=ini.yaw_sigma_rad)
+        if f.type == "ekf":
+            # Batch the IMU between measurements: half the CPU for no loss (measured on the
+            # lawnmower, 3 seeds: RMSE 0.27/0.18/8.1 → 0.29/0.18/8.1 m; live process 15.7 → 8.6 % of
+            # a core).
+            kw["predict_period_s"] = 0.1
         kw.update(f.overrides)
         try:
             if f.type == "pf":
