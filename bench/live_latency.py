@@ -93,12 +93,14 @@ def run_case(duration_s: float, ping_interval_s: float | None, work: Path) -> di
     pings, vpes = np.array(ping_t), np.array(vpe_t)
     i = np.searchsorted(pings, vpes, side="right") - 1
     since_ping_ms = (vpes[i >= 0] - pings[i[i >= 0]]) / 1e6
-    j = np.searchsorted(vpes, pings, side="left")
-    to_next_ms = (vpes[j[j < vpes.size]] - pings[j < vpes.size]) / 1e6
+    fixed = pings[(pings > vpes[0]) & (pings < vpes[-1])]  # while estimates are being sent
+    to_next_ms = (vpes[np.searchsorted(vpes, fixed, side="left")] - fixed) / 1e6
     return {"pings_per_s": pings.size / ((pings[-1] - pings[0]) / 1e9),
             "vpe_per_s": vpes.size / ((vpes[-1] - vpes[0]) / 1e9),
-            "lat_median_ms": float(np.median(since_ping_ms)), "lat_p99_ms": float(np.percentile(since_ping_ms, 99)),
-            "next_median_ms": float(np.median(to_next_ms)), "next_p99_ms": float(np.percentile(to_next_ms, 99)),
+            "lat_median_ms": float(np.median(since_ping_ms)),
+            "lat_p99_ms": float(np.percentile(since_ping_ms, 99)),
+            "next_median_ms": float(np.median(to_next_ms)),
+            "next_p99_ms": float(np.percentile(to_next_ms, 99)),
             "cpu_core": (c1 - c0) / (t1 - t0), "rss_mb": rss}
 
 
@@ -118,7 +120,8 @@ def main() -> None:
               ("lat_p99_ms", "last ping → VPE p99 ms (≤ 20)", "{:.2f}"),
               ("next_median_ms", "ping → next VPE median ms", "{:.1f}"),
               ("next_p99_ms", "ping → next VPE p99 ms", "{:.1f}"),
-              ("cpu_core", "CPU, fraction of a core (≤ 0.10)", "{:.3f}"), ("rss_mb", "peak RSS MB (≤ 200)", "{:.0f}")]
+              ("cpu_core", "CPU, fraction of a core (≤ 0.10)", "{:.3f}"),
+              ("rss_mb", "peak RSS MB (≤ 200)", "{:.0f}")]
     for key, label, fmt in labels:
         print(f"{label:<34}" + "".join(f"{fmt.format(r[key]):>22}" for r in rows.values()))
     a, b = rows.values()
