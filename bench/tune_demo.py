@@ -1,6 +1,6 @@
 """A tuning run on simulated logs, checked on logs it was not tuned on.
 
-Simulates training logs (lawnmower seeds 10, 11, 12) and hold-out logs (lawnmower seeds 20, 21
+Simulates training logs (lawnmower seeds 10 to 15) and hold-out logs (lawnmower seeds 20 to 23
 and a figure-eight, seed 5), 50 s each, once into ``$TMPDIR/navfilter-tune-demo``, then runs
 
     navfilter tune TRAIN... --trials N --workers K --seed S --out DIR --holdout HOLD...
@@ -21,8 +21,8 @@ from pathlib import Path
 from navfilter.runtime.cli import main as navfilter
 from navfilter.runtime.simlog import write_sim_log
 
-TRAIN = [("lawnmower", 10), ("lawnmower", 11), ("lawnmower", 12)]
-HOLDOUT = [("lawnmower", 20), ("lawnmower", 21), ("figure-eight", 5)]
+TRAIN = [("lawnmower", s) for s in range(10, 16)]
+HOLDOUT = [*(("lawnmower", s) for s in range(20, 24)), ("figure-eight", 5)]
 
 
 def make(runs: list[tuple[str, int]], duration_s: float) -> list[str]:

@@ -565,16 +565,15 @@ def tune(logs: Sequence[str | Path], *, trials: int, workers: int | None = None,
     current = {p.name: current_value(cfgs[0], p.name) for p in params}
     if len(set(names)) != len(names):
         raise TuneError(f"the search space names a parameter twice: {names}")
-    for p in params:  # both ends (or every choice) must make a valid config for every log
-        values = p.choices if p.kind == "choice" else (p.low, p.high)
-        for v in values:
-            v = int(v) if p.kind == "int" else v
-            for path in train:
-                try:
-                    with LogFile.open(path) as lf:
+    for path in train:  # both ends (or every choice) must make a valid config for every log
+        with LogFile.open(path) as lf:
+            for p in params:
+                for v in p.choices if p.kind == "choice" else (p.low, p.high):
+                    v = int(v) if p.kind == "int" else v
+                    try:
                         config_of(lf, None, {**fixed, ("filter", p.name): v})
-                except (ConfigError, ReplayError) as e:
-                    raise TuneError(f"parameter {p.name} = {v!r}: {e}") from None
+                    except (ConfigError, ReplayError) as e:
+                        raise TuneError(f"parameter {p.name} = {v!r}: {e}") from None
 
     staging = _Staging(Path(out_dir)) if out_dir is not None else None
     try:
