@@ -38,6 +38,14 @@ with ``v0`` the velocity the de-skew used. The update then corrects the velocity
 pose, and its innovation covariance ``S`` carries the velocity's share ``G P_vv Gᵀ``, so a wall
 seen while the velocity is still uncertain is neither over-trusted nor rejected.
 
+Pose fixes
+----------
+A single-shot fix ``(x, y, ψ)`` with its covariance is a direct observation of the pose,
+:class:`PoseObservation`: ``h(x) = (x, y, ψ)``, ``H`` selects those states. The first fix is
+applied to the dead-reckoned vague belief as an update (rather than replacing it) so that what
+the vague start learnt jointly about velocity and accelerometer bias, and their correlation,
+survives the fix.
+
 Echoes on walls
 ---------------
 A single ping's echo ``p_b`` (body frame, at the ping's own time, so nothing to de-skew) that the
@@ -73,6 +81,7 @@ from sonar.features import Extraction
 __all__ = [
     "DeskewedWall",
     "EchoOnWall",
+    "PoseObservation",
     "compass_measurement",
     "depth_measurement",
     "inflate_extraction",
@@ -195,4 +204,23 @@ class EchoOnWall(ModelBase):
         H = np.zeros((1, len(np.asarray(x))))
         H[0, State.X], H[0, State.Y] = n
         H[0, State.YAW] = float(n @ (_J @ rp))
+        return H
+
+
+_POSE_IDX = (State.X, State.Y, State.YAW)
+
+
+@dataclass(frozen=True, eq=False)
+class PoseObservation(ModelBase):
+    """The pose ``(x, y, ψ)`` observed directly (a single-shot fix): ``h(x) = x[X, Y, YAW]``."""
+
+    _angular = (False, False, True)
+
+    def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.array(np.asarray(x, dtype=np.float64)[..., list(_POSE_IDX)])
+
+    def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        H = np.zeros((3, len(np.asarray(x))))
+        for k, i in enumerate(_POSE_IDX):
+            H[k, i] = 1.0
         return H

@@ -125,6 +125,7 @@ from navfilter.fusion.estimators import Adapter, EchoPoints, PfAdapter, adapter_
 from navfilter.fusion.features import (
     DeskewedWall,
     EchoOnWall,
+    PoseObservation,
     compass_measurement,
     depth_measurement,
     inflate_extraction,
@@ -218,8 +219,14 @@ class PipelineConfig:
     max_accel_mps2: float = 20.0
     max_yaw_rate_rad_s: float = 5.0
     max_speed_mps: float = 1.5
+    max_speed_sigmas: float = 3.0
+    # De-skewed walls: keep only the velocity across the matched map wall in G (see _associate).
+    wall_normal_velocity_only: bool = True
     lost_after_s: float = 6.0
     lost_nis_per_dof: float = 6.0
+    # The EKF's first fix: a pose update of the dead-reckoned vague belief (keeps velocity, biases
+    # and their correlations) instead of a fresh belief that keeps the velocity only.
+    first_fix_update: bool = True
     # EKF sonar updates: "walls" (sector walls, velocity-coupled) or "echoes" (each ping's echo
     # on the wall the map predicts, at the ping's own time; every echo_stride-th ping).
     ekf_sonar: Literal["walls", "echoes"] = "walls"
@@ -887,11 +894,19 @@ class NavigationPipeline:
         keep_velocity = not self._fixed and not self.is_pf
         reset_velocity = self._lost  # the lost filter's velocity is what went wrong
 
+        pose_fix_m = Measurement(t_ref, np.array([hyp.x_m, hyp.y_m, hyp.yaw_rad]),
+                                 np.asarray(hyp.cov, dtype=np.float64), PoseObservation(),
+                                 "fix", math.inf)
+
         def set_state(a: Adapter) -> None:
             b = belief
             if keep_velocity and not reset_velocity:
                 # Before the first fix the vague start dead-reckoned the IMU from its own
-                # velocity prior: keep that velocity (the fix says nothing about it).
+                # velocity and bias priors: the fix is applied to it as an update, so that the
+                # velocity, the biases and their correlation survive (the fix says nothing
+                # about them); replacing the pose would drop that correlation.
+                if c.first_fix_update and a.update(pose_fix_m).accepted:
+                    return
                 prior = a.belief()
                 x, P = np.array(b.x), np.array(b.P)
                 x[_V] = prior.x[_V]
@@ -1160,6 +1175,13 @@ class NavigationPipeline:
             if g is None or not isinstance(m.model, WallLine):
                 out.append(m)
                 continue
+            if c.wall_normal_velocity_only:
+                # A straight wall does not move when its points slide along it: only the
+                # velocity across the map wall bends the fit. The finite-difference G of noisy
+                # (or already smeared) points has a spurious along-wall part, which would tie
+                # the along-wall velocity to the wall's angle; keep the normal part.
+                nrm = np.array([math.cos(m.model.normal_rad), math.sin(m.model.normal_rad)])
+                g = g @ np.outer(nrm, nrm)
             out.append(Measurement(m.t_ns, m.z, np.asarray(walls[i].cov), DeskewedWall(
                 m.model, g, sens.v0_mps), m.landmark_id, m.gate_chi2))
         out += list(a.measurements[k:])
@@ -1231,7 +1253,17 @@ class NavigationPipeline:
         except ValueError:
             self.counters.invalid_belief += 1
             return []
-        speed = math.hypot(float(b.x[State.VX]), float(b.x[State.VY]))
+        vx, vy = float(b.x[State.VX]), float(b.x[State.VY])
+        speed = math.hypot(vx, vy)
+        # Only a speed the belief itself rules out is absurd: an uncertain velocity (a long leg
+        # without a wall across it) may stray beyond the limit by a few σ and recover at the
+        # next such wall; re-initialising would throw away the biases learnt so far.
+        if speed > 0.0:
+            ux, uy = vx / speed, vy / speed
+            s_speed = math.sqrt(max(ux * ux * float(b.P[State.VX, State.VX])
+                                    + 2.0 * ux * uy * float(b.P[State.VX, State.VY])
+                                    + uy * uy * float(b.P[State.VY, State.VY]), 0.0))
+            speed -= c.max_speed_sigmas * s_speed
         if speed > c.max_speed_mps and self._fixed and not self._lost:
             self.counters.absurd_velocity += 1
             if not self.is_pf:
