@@ -30,8 +30,9 @@ multiple of real time (taken from the runs above).
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
 
 The motion-model noise below is a tuning of :class:`navfilter.core.motion.ImuMotionNoise` for
-the simulated autopilot (``imu.sim`` defaults): the state has no gyro-bias term, so the heading
-noise is raised to cover a ±0.2 °/s gyro bias between compass updates; the velocity damping is
+the simulated autopilot (``imu.sim`` defaults): the pipeline removes the gyro's heading-rate bias
+(:mod:`navfilter.fusion.gyrobias`, fitted against the compass), so the heading noise is the gyro's
+white noise (0.15 °/s per sample) doubled for what is left of the bias; the velocity damping is
 off (the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag);
 the accelerometer-bias walk is small (the simulated bias is constant).
 """
@@ -71,7 +72,7 @@ POSE = [State.X, State.Y, State.YAW]
 
 def motion_noise() -> ImuMotionNoise:
     """The motion model's noise for the simulated autopilot (module docstring)."""
-    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=2e-4,
+    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(0.3), accel_bias_walk=2e-4,
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
 
 

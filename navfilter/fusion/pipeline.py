@@ -131,6 +131,7 @@ from navfilter.fusion.features import (
     inflate_extraction,
     stamp_extraction,
 )
+from navfilter.fusion.gyrobias import GyroBiasConfig, GyroBiasTracker
 from navfilter.fusion.history import History, HistoryEntry, InputAccumulator
 from sonar.errors import SonarError
 from sonar.features import Extraction, PoseFix, WallFeature
@@ -233,6 +234,9 @@ class PipelineConfig:
     echo_stride: int = 1
     echo_sigma_m: float = 0.03
     echo_gate_m: float = 0.5
+    # Gyro heading-rate bias tracked against the compass heading and removed from the input
+    # (navfilter.fusion.gyrobias); None: the raw rate.
+    gyro_bias: GyroBiasConfig | None = field(default_factory=GyroBiasConfig)
     # Particle filter.
     pf_sonar: Literal["echoes", "walls", "both"] = "echoes"
     pf_init: Literal["global", "fix"] = "global"
@@ -424,6 +428,7 @@ class NavigationPipeline:
         self._front_ns: int | None = None
         self._newest_ns: int | None = None
         self._jump_run = 0
+        self._gyro_bias = GyroBiasTracker(c.gyro_bias) if c.gyro_bias is not None else None
         self._reset_state()
         self.first_fix_t_ns: int | None = None
 
@@ -474,6 +479,8 @@ class NavigationPipeline:
         self._history.clear()
         self._track.clear()
         self._cutter.reset()
+        if self._gyro_bias is not None:
+            self._gyro_bias.restart()
 
     # Public API ----------------------------------------------------------------------------
 
@@ -638,7 +645,9 @@ class NavigationPipeline:
                 # No IMU stream: the ATTITUDE rates give the heading rate, no acceleration.
                 rate = (euler_yaw_rate(ev.roll_rad, ev.pitch_rad, ev.pitchspeed_rad_s,
                                        ev.yawspeed_rad_s) if ev.has_rates else 0.0)
-                new_u = self._plausible(MotionInput(np.zeros(2), rate))
+                new_u = self._plausible(MotionInput(np.zeros(2), self._unbiased_rate(t, rate)))
+            if self._gyro_bias is not None:
+                self._gyro_bias.heading(t, ev.yaw_rad)
             m = self._measurement_of(ev)
             if m is not None:
                 obs.append(m)
@@ -652,7 +661,7 @@ class NavigationPipeline:
             g = np.asarray(ev.gyro_rad_s, dtype=np.float64)
             rate = euler_yaw_rate(att.roll_rad, att.pitch_rad, float(g[1]), float(g[2]))
             new_u = self._plausible(motion_input_from(ev.accel_mps2, att.roll_rad, att.pitch_rad,
-                                                      rate))
+                                                      self._unbiased_rate(t, rate)))
         elif isinstance(ev, DepthSample):
             m = self._measurement_of(ev)
             if m is not None:
@@ -671,6 +680,19 @@ class NavigationPipeline:
         self._pending += reports
         self._track.drop_before(t - round(c.track_s * NS))
         return self._output(t)
+
+    def _unbiased_rate(self, t: int, rate: float) -> float:
+        """``rate`` fed to the gyro-bias tracker, and returned minus the bias it has found."""
+        gb = self._gyro_bias
+        if gb is None or not math.isfinite(rate) or abs(rate) > self.config.max_yaw_rate_rad_s:
+            return rate
+        gb.rate(t, rate)
+        return rate - gb.bias_rad_s
+
+    @property
+    def gyro_bias_rad_s(self) -> float:
+        """The heading-rate bias removed from the gyro (rad/s; 0 while unknown or disabled)."""
+        return self._gyro_bias.bias_rad_s if self._gyro_bias is not None else 0.0
 
     def _plausible(self, u: MotionInput) -> MotionInput | None:
         c = self.config
