@@ -68,6 +68,11 @@ FILTERS = ("EKF", "EKFe", "PF")
 NS = 1_000_000_000
 EVAL_STEP_NS = 500_000_000
 POSE = [State.X, State.Y, State.YAW]
+BOUND_WALL_SIGMA_M = 0.015
+"""The PCRLB's wall-distance noise floor: the sensor as issue 3 first modelled it, kept fixed as the
+yardstick (the pipeline's own floor, ``PipelineConfig.wall_sigma_m``, is a tuning and may be larger)."""
+BOUND_MIN_POINTS = 7
+"""A wall counts in the bound when this many beams hit it first (the extractor's ``min_inliers``)."""
 
 
 def motion_noise() -> ImuMotionNoise:
@@ -160,8 +165,8 @@ def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.flo
     sectors = [(s.t_ns, s.angle_grad) for p in run.pings for s in cut.feed(p)]
     sens = TruthSensors(sc.pool, sc.mount, sc.sonar.range_m, sc.map_heading_rad,
                         sc.compass_offset_rad, compass_period_s=cfg.compass_period_s,
-                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=cfg.wall_sigma_m,
-                        wall_sigma_rad=cfg.wall_sigma_rad)
+                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=BOUND_WALL_SIGMA_M,
+                        wall_sigma_rad=cfg.wall_sigma_rad, min_points=BOUND_MIN_POINTS)
     b0 = np.diag([4.0, 4.0, 0.01, 0.09, 0.09, 0.01, 0.0025, 0.0025, 4.0])
     tr = pcrlb_along(b0, ImuDrivenPlanar(motion_noise()),
                      scenario_steps(run.truth, sens, run.t0_ns, run.t1_ns, sectors), run.t0_ns)

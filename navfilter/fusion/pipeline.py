@@ -160,8 +160,10 @@ class PipelineConfig:
     """Settings of :class:`NavigationPipeline` (module docstring; units in the names).
 
     The defaults suit an EKF with the scenarios' Ping360 set-up (15 m range, 2 grad steps: hence
-    ``LineConfig(max_gap_m=1.5, min_inliers=10)``, whose 0.6 m default gap splits walls seen at
-    10 m with one missed ping); :meth:`for_particle_filter` gives the particle filter's.
+    ``LineConfig(max_gap_m=1.5, min_inliers=7)``, whose 0.6 m default gap splits walls seen at
+    10 m with one missed ping, and 7 points keep the far end wall, 14 m away, which shows about 9
+    echoes inside the 15 m range and is the only along-pool information on long legs);
+    :meth:`for_particle_filter` gives the particle filter's.
 
     Groups (see the module docstring for how each is used): the map and the sonar's mount and
     extractor settings; sectors and de-skew (``sector_grad``, ``deskew_reference``,
@@ -180,7 +182,7 @@ class PipelineConfig:
     mount: SonarMount = field(default_factory=SonarMount)
     map_heading_rad: float = 0.0
     extractor: Literal["robust", "paper"] = "robust"
-    lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=10))
+    lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=7))
     paper: PaperConfig = field(default_factory=PaperConfig)
     posefix: PoseFixConfig = field(default_factory=PoseFixConfig)
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -195,8 +197,10 @@ class PipelineConfig:
     fix_speed_mps: float = 0.3
     fix_sigma_rad: float = math.radians(2.0)
     max_incidence_rad: float = math.radians(60.0)
-    min_refit_points: int = 8
-    wall_sigma_m: float = 0.015
+    min_refit_points: int = 7
+    # 3 cm: at 45–60° incidence the 2° beam's near edge makes echoes a few cm short (measured
+    # 5 cm on a wall 1 m away), which the TLS covariance does not see.
+    wall_sigma_m: float = 0.03
     wall_sigma_rad: float = math.radians(0.8)
     corner_sigma_m: float = 0.03
     # Autopilot measurements.
@@ -221,6 +225,10 @@ class PipelineConfig:
     max_yaw_rate_rad_s: float = 5.0
     max_speed_mps: float = 1.5
     max_speed_sigmas: float = 3.0
+    # EKF lost when its position σ exceeds lost_sigma_m or its estimate lies more than
+    # lost_outside_m outside the pool.
+    lost_sigma_m: float = 10.0
+    lost_outside_m: float = 1.0
     # De-skewed walls: keep only the velocity across the matched map wall in G (see _associate).
     wall_normal_velocity_only: bool = True
     lost_after_s: float = 6.0
@@ -328,6 +336,7 @@ class PipelineCounters:
     resets: int = 0
     lost: int = 0
     absurd_velocity: int = 0
+    implausible_position: int = 0
     invalid_belief: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -693,6 +702,19 @@ class NavigationPipeline:
     def gyro_bias_rad_s(self) -> float:
         """The heading-rate bias removed from the gyro (rad/s; 0 while unknown or disabled)."""
         return self._gyro_bias.bias_rad_s if self._gyro_bias is not None else 0.0
+
+    def _implausible_position(self, b: Belief) -> bool:
+        c = self.config
+        if max(b.std(State.X), b.std(State.Y)) > c.lost_sigma_m:
+            return True
+        xy = b.x[[State.X, State.Y]]
+        if bool(c.pool.contains(xy[None, :])[0]):
+            return False
+        seg = c.pool.segments_m
+        p0, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+        u = np.clip(np.sum((xy - p0) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
+        dist = float(np.min(np.hypot(*(xy - p0 - u[:, None] * d).T)))
+        return dist > c.lost_outside_m
 
     def _plausible(self, u: MotionInput) -> MotionInput | None:
         c = self.config
@@ -1292,6 +1314,11 @@ class NavigationPipeline:
                 # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
                 # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
+        if not self.is_pf and self._fixed and not self._lost and self._implausible_position(b):
+            # A position σ of metres, or an estimate well outside the pool, is no fix however
+            # well the (then very wide) gates still pass the echoes: re-initialise.
+            self.counters.implausible_position += 1
+            self._declare_lost()
         fixed = self._fixed and not self._lost
         if self.is_pf:
             converged = max(b.std(State.X), b.std(State.Y)) < c.pf_fixed_sigma_m
