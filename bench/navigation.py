@@ -30,8 +30,9 @@ multiple of real time (taken from the runs above).
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
 
 The motion-model noise below is a tuning of :class:`navfilter.core.motion.ImuMotionNoise` for
-the simulated autopilot (``imu.sim`` defaults): the state has no gyro-bias term, so the heading
-noise is raised to cover a ±0.2 °/s gyro bias between compass updates; the velocity damping is
+the simulated autopilot (``imu.sim`` defaults): the pipeline removes the gyro's heading-rate bias
+(:mod:`navfilter.fusion.gyrobias`, fitted against the compass), so the heading noise is the gyro's
+white noise (0.15 °/s per sample) doubled for what is left of the bias; the velocity damping is
 off (the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag);
 the accelerometer-bias walk is small (the simulated bias is constant).
 """
@@ -67,11 +68,16 @@ FILTERS = ("EKF", "EKFe", "PF")
 NS = 1_000_000_000
 EVAL_STEP_NS = 500_000_000
 POSE = [State.X, State.Y, State.YAW]
+BOUND_WALL_SIGMA_M = 0.015
+"""The PCRLB's wall-distance noise floor: the sensor as issue 3 first modelled it, kept fixed as the
+yardstick (the pipeline's own floor, ``PipelineConfig.wall_sigma_m``, is a tuning and may be larger)."""
+BOUND_MIN_POINTS = 7
+"""A wall counts in the bound when this many beams hit it first (the extractor's ``min_inliers``)."""
 
 
 def motion_noise() -> ImuMotionNoise:
     """The motion model's noise for the simulated autopilot (module docstring)."""
-    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=2e-4,
+    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(0.3), accel_bias_walk=2e-4,
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
 
 
@@ -159,8 +165,8 @@ def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.flo
     sectors = [(s.t_ns, s.angle_grad) for p in run.pings for s in cut.feed(p)]
     sens = TruthSensors(sc.pool, sc.mount, sc.sonar.range_m, sc.map_heading_rad,
                         sc.compass_offset_rad, compass_period_s=cfg.compass_period_s,
-                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=cfg.wall_sigma_m,
-                        wall_sigma_rad=cfg.wall_sigma_rad)
+                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=BOUND_WALL_SIGMA_M,
+                        wall_sigma_rad=cfg.wall_sigma_rad, min_points=BOUND_MIN_POINTS)
     b0 = np.diag([4.0, 4.0, 0.01, 0.09, 0.09, 0.01, 0.0025, 0.0025, 4.0])
     tr = pcrlb_along(b0, ImuDrivenPlanar(motion_noise()),
                      scenario_steps(run.truth, sens, run.t0_ns, run.t1_ns, sectors), run.t0_ns)

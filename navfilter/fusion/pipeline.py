@@ -125,11 +125,13 @@ from navfilter.fusion.estimators import Adapter, EchoPoints, PfAdapter, adapter_
 from navfilter.fusion.features import (
     DeskewedWall,
     EchoOnWall,
+    PoseObservation,
     compass_measurement,
     depth_measurement,
     inflate_extraction,
     stamp_extraction,
 )
+from navfilter.fusion.gyrobias import GyroBiasConfig, GyroBiasTracker
 from navfilter.fusion.history import History, HistoryEntry, InputAccumulator
 from sonar.errors import SonarError
 from sonar.features import Extraction, PoseFix, WallFeature
@@ -158,8 +160,10 @@ class PipelineConfig:
     """Settings of :class:`NavigationPipeline` (module docstring; units in the names).
 
     The defaults suit an EKF with the scenarios' Ping360 set-up (15 m range, 2 grad steps: hence
-    ``LineConfig(max_gap_m=1.5, min_inliers=10)``, whose 0.6 m default gap splits walls seen at
-    10 m with one missed ping); :meth:`for_particle_filter` gives the particle filter's.
+    ``LineConfig(max_gap_m=1.5, min_inliers=7)``, whose 0.6 m default gap splits walls seen at
+    10 m with one missed ping, and 7 points keep the far end wall, 14 m away, which shows about 9
+    echoes inside the 15 m range and is the only along-pool information on long legs);
+    :meth:`for_particle_filter` gives the particle filter's.
 
     Groups (see the module docstring for how each is used): the map and the sonar's mount and
     extractor settings; sectors and de-skew (``sector_grad``, ``deskew_reference``,
@@ -178,7 +182,7 @@ class PipelineConfig:
     mount: SonarMount = field(default_factory=SonarMount)
     map_heading_rad: float = 0.0
     extractor: Literal["robust", "paper"] = "robust"
-    lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=10))
+    lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=7))
     paper: PaperConfig = field(default_factory=PaperConfig)
     posefix: PoseFixConfig = field(default_factory=PoseFixConfig)
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -193,8 +197,10 @@ class PipelineConfig:
     fix_speed_mps: float = 0.3
     fix_sigma_rad: float = math.radians(2.0)
     max_incidence_rad: float = math.radians(60.0)
-    min_refit_points: int = 8
-    wall_sigma_m: float = 0.015
+    min_refit_points: int = 7
+    # 3 cm: at 45–60° incidence the 2° beam's near edge makes echoes a few cm short (measured
+    # 5 cm on a wall 1 m away), which the TLS covariance does not see.
+    wall_sigma_m: float = 0.03
     wall_sigma_rad: float = math.radians(0.8)
     corner_sigma_m: float = 0.03
     # Autopilot measurements.
@@ -218,14 +224,27 @@ class PipelineConfig:
     max_accel_mps2: float = 20.0
     max_yaw_rate_rad_s: float = 5.0
     max_speed_mps: float = 1.5
+    max_speed_sigmas: float = 3.0
+    # EKF lost when its position σ exceeds lost_sigma_m or its estimate lies more than
+    # lost_outside_m outside the pool.
+    lost_sigma_m: float = 10.0
+    lost_outside_m: float = 1.0
+    # De-skewed walls: keep only the velocity across the matched map wall in G (see _associate).
+    wall_normal_velocity_only: bool = True
     lost_after_s: float = 6.0
     lost_nis_per_dof: float = 6.0
+    # The EKF's first fix: a pose update of the dead-reckoned vague belief (keeps velocity, biases
+    # and their correlations) instead of a fresh belief that keeps the velocity only.
+    first_fix_update: bool = True
     # EKF sonar updates: "walls" (sector walls, velocity-coupled) or "echoes" (each ping's echo
     # on the wall the map predicts, at the ping's own time; every echo_stride-th ping).
     ekf_sonar: Literal["walls", "echoes"] = "walls"
     echo_stride: int = 1
     echo_sigma_m: float = 0.03
     echo_gate_m: float = 0.5
+    # Gyro heading-rate bias tracked against the compass heading and removed from the input
+    # (navfilter.fusion.gyrobias); None: the raw rate.
+    gyro_bias: GyroBiasConfig | None = field(default_factory=GyroBiasConfig)
     # Particle filter.
     pf_sonar: Literal["echoes", "walls", "both"] = "echoes"
     pf_init: Literal["global", "fix"] = "global"
@@ -322,6 +341,7 @@ class PipelineCounters:
     resets: int = 0
     lost: int = 0
     absurd_velocity: int = 0
+    implausible_position: int = 0
     invalid_belief: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -422,6 +442,7 @@ class NavigationPipeline:
         self._front_ns: int | None = None
         self._newest_ns: int | None = None
         self._jump_run = 0
+        self._gyro_bias = GyroBiasTracker(c.gyro_bias) if c.gyro_bias is not None else None
         self._reset_state()
         self.first_fix_t_ns: int | None = None
 
@@ -472,6 +493,8 @@ class NavigationPipeline:
         self._history.clear()
         self._track.clear()
         self._cutter.reset()
+        if self._gyro_bias is not None:
+            self._gyro_bias.restart()
 
     # Public API ----------------------------------------------------------------------------
 
@@ -636,7 +659,9 @@ class NavigationPipeline:
                 # No IMU stream: the ATTITUDE rates give the heading rate, no acceleration.
                 rate = (euler_yaw_rate(ev.roll_rad, ev.pitch_rad, ev.pitchspeed_rad_s,
                                        ev.yawspeed_rad_s) if ev.has_rates else 0.0)
-                new_u = self._plausible(MotionInput(np.zeros(2), rate))
+                new_u = self._plausible(MotionInput(np.zeros(2), self._unbiased_rate(t, rate)))
+            if self._gyro_bias is not None:
+                self._gyro_bias.heading(t, ev.yaw_rad)
             m = self._measurement_of(ev)
             if m is not None:
                 obs.append(m)
@@ -650,7 +675,7 @@ class NavigationPipeline:
             g = np.asarray(ev.gyro_rad_s, dtype=np.float64)
             rate = euler_yaw_rate(att.roll_rad, att.pitch_rad, float(g[1]), float(g[2]))
             new_u = self._plausible(motion_input_from(ev.accel_mps2, att.roll_rad, att.pitch_rad,
-                                                      rate))
+                                                      self._unbiased_rate(t, rate)))
         elif isinstance(ev, DepthSample):
             m = self._measurement_of(ev)
             if m is not None:
@@ -669,6 +694,32 @@ class NavigationPipeline:
         self._pending += reports
         self._track.drop_before(t - round(c.track_s * NS))
         return self._output(t)
+
+    def _unbiased_rate(self, t: int, rate: float) -> float:
+        """``rate`` fed to the gyro-bias tracker, and returned minus the bias it has found."""
+        gb = self._gyro_bias
+        if gb is None or not math.isfinite(rate) or abs(rate) > self.config.max_yaw_rate_rad_s:
+            return rate
+        gb.rate(t, rate)
+        return rate - gb.bias_rad_s
+
+    @property
+    def gyro_bias_rad_s(self) -> float:
+        """The heading-rate bias removed from the gyro (rad/s; 0 while unknown or disabled)."""
+        return self._gyro_bias.bias_rad_s if self._gyro_bias is not None else 0.0
+
+    def _implausible_position(self, b: Belief) -> bool:
+        c = self.config
+        if max(b.std(State.X), b.std(State.Y)) > c.lost_sigma_m:
+            return True
+        xy = b.x[[State.X, State.Y]]
+        if bool(c.pool.contains(xy[None, :])[0]):
+            return False
+        seg = c.pool.segments_m
+        p0, d = seg[:, 0], seg[:, 1] - seg[:, 0]
+        u = np.clip(np.sum((xy - p0) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
+        dist = float(np.min(np.hypot(*(xy - p0 - u[:, None] * d).T)))
+        return dist > c.lost_outside_m
 
     def _plausible(self, u: MotionInput) -> MotionInput | None:
         c = self.config
@@ -903,11 +954,19 @@ class NavigationPipeline:
         keep_velocity = not self._fixed and not self.is_pf
         reset_velocity = self._lost  # the lost filter's velocity is what went wrong
 
+        pose_fix_m = Measurement(t_ref, np.array([hyp.x_m, hyp.y_m, hyp.yaw_rad]),
+                                 np.asarray(hyp.cov, dtype=np.float64), PoseObservation(),
+                                 "fix", math.inf)
+
         def set_state(a: Adapter) -> None:
             b = belief
             if keep_velocity and not reset_velocity:
                 # Before the first fix the vague start dead-reckoned the IMU from its own
-                # velocity prior: keep that velocity (the fix says nothing about it).
+                # velocity and bias priors: the fix is applied to it as an update, so that the
+                # velocity, the biases and their correlation survive (the fix says nothing
+                # about them); replacing the pose would drop that correlation.
+                if c.first_fix_update and a.update(pose_fix_m).accepted:
+                    return
                 prior = a.belief()
                 x, P = np.array(b.x), np.array(b.P)
                 x[_V] = prior.x[_V]
@@ -1184,6 +1243,13 @@ class NavigationPipeline:
             if g is None or not isinstance(m.model, WallLine):
                 out.append(m)
                 continue
+            if c.wall_normal_velocity_only:
+                # A straight wall does not move when its points slide along it: only the
+                # velocity across the map wall bends the fit. The finite-difference G of noisy
+                # (or already smeared) points has a spurious along-wall part, which would tie
+                # the along-wall velocity to the wall's angle; keep the normal part.
+                nrm = np.array([math.cos(m.model.normal_rad), math.sin(m.model.normal_rad)])
+                g = g @ np.outer(nrm, nrm)
             out.append(Measurement(m.t_ns, m.z, np.asarray(walls[i].cov), DeskewedWall(
                 m.model, g, sens.v0_mps), m.landmark_id, m.gate_chi2))
         out += list(a.measurements[k:])
@@ -1255,13 +1321,28 @@ class NavigationPipeline:
         except ValueError:
             self.counters.invalid_belief += 1
             return []
-        speed = math.hypot(float(b.x[State.VX]), float(b.x[State.VY]))
+        vx, vy = float(b.x[State.VX]), float(b.x[State.VY])
+        speed = math.hypot(vx, vy)
+        # Only a speed the belief itself rules out is absurd: an uncertain velocity (a long leg
+        # without a wall across it) may stray beyond the limit by a few σ and recover at the
+        # next such wall; re-initialising would throw away the biases learnt so far.
+        if speed > 0.0:
+            ux, uy = vx / speed, vy / speed
+            s_speed = math.sqrt(max(ux * ux * float(b.P[State.VX, State.VX])
+                                    + 2.0 * ux * uy * float(b.P[State.VX, State.VY])
+                                    + uy * uy * float(b.P[State.VY, State.VY]), 0.0))
+            speed -= c.max_speed_sigmas * s_speed
         if speed > c.max_speed_mps and self._fixed and not self._lost:
             self.counters.absurd_velocity += 1
             if not self.is_pf:
                 # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
                 # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
+        if not self.is_pf and self._fixed and not self._lost and self._implausible_position(b):
+            # A position σ of metres, or an estimate well outside the pool, is no fix however
+            # well the (then very wide) gates still pass the echoes: re-initialise.
+            self.counters.implausible_position += 1
+            self._declare_lost()
         fixed = self._fixed and not self._lost
         if self.is_pf:
             converged = max(b.std(State.X), b.std(State.Y)) < c.pf_fixed_sigma_m
