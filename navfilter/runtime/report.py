@@ -62,7 +62,12 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 import textwrap
 import time
 import tomllib
@@ -106,7 +111,20 @@ from sonar.ping import Ping
 from sonar.poolmap import PoolMap
 from sonar.scan import Scan, ScanAssembler
 
-__all__ = ["HTML_NAME", "ReportError", "RunData", "load_run_data", "write_report", "write_report_for_log"]
+__all__ = [
+    "HTML_NAME",
+    "BrowserError",
+    "ImageState",
+    "ReportError",
+    "ReportOutput",
+    "RunData",
+    "render",
+    "find_chromium",
+    "load_run_data",
+    "render_in_browser",
+    "write_report",
+    "write_report_for_log",
+]
 
 HTML_NAME = "report.html"
 ELLIPSE_K = math.sqrt(-2.0 * math.log(0.05))
@@ -616,7 +634,6 @@ def plot_nees(data: RunData, path: Path) -> Plot | str:
     ts = _t_s(data, tr.t_ns[sel])
     fig = Figure(figsize=(11, 5.6))
     axes = fig.subplots(2, 1, sharex=True)
-    summary = []
     for ax, vals, dof, name in ((axes[0], n_pos, 2, "position (x, y)"),
                                 (axes[1], n_pose, 3, "pose (x, y, ψ)")):
         lo, hi = chi2_band(dof, 1)
@@ -633,17 +650,17 @@ def plot_nees(data: RunData, path: Path) -> Plot | str:
         ax.set_title(f"{name}, {dof} dof: mean {mean:.2f}, {100 * inside:.0f} % inside "
                      f"[{lo:.3f}, {hi:.2f}] (95 % expected), {int((~ok).sum())} not finite", fontsize=9)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
-        summary.append((name, mean, inside))
     axes[-1].set_xlabel("time since the start of the log (s)")
     fig.tight_layout()
     _save(fig, path)
+    rate_hz = (len(ts) - 1) / float(ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 0.0
     return Plot(path.name, "NEES against the truth", (
         "The normalised estimation error squared ẽᵀP⁻¹ẽ of every fixed estimate: the true error "
         "measured in units of the filter's own covariance, for the position (top, χ²(2)) and the "
         "position with yaw (bottom, χ²(3)). A consistent filter keeps 95 % of the values between "
         "the dashed lines with a mean near the grey line. Values mostly above: the filter is more "
         "certain than it should be; mostly below: it is too cautious. Successive values are strongly "
-        "correlated (50 estimates a second), so read the fraction inside, not single spikes."))
+        f"correlated ({rate_hz:.0f} estimates a second), so read the fraction inside, not single spikes."))
 
 
 def plot_innovations(data: RunData, path: Path) -> Plot | str:
@@ -713,6 +730,9 @@ def plot_innovations(data: RunData, path: Path) -> Plot | str:
 # ----------------------------------------------------------------------------- sonar turns
 
 
+_HOLD_NS = 1_000_000_000
+
+
 @dataclass(frozen=True, eq=False)
 class _Poses:
     """Poses ``(x, y, yaw)`` at given times from the truth or the estimate; ``source`` names it."""
@@ -723,7 +743,10 @@ class _Poses:
     yaw_unwrapped: NDArray[np.float64]
 
     def at(self, t_ns: NDArray[np.int64]) -> NDArray[np.float64] | None:
-        if self.t_ns.size < 2 or t_ns[0] < self.t_ns[0] or t_ns[-1] > self.t_ns[-1]:
+        """Interpolated poses, held constant up to ``_HOLD_NS`` beyond the ends (the first pings
+        come before the first estimate); None when the times reach further out."""
+        if (self.t_ns.size < 2 or t_ns[0] < self.t_ns[0] - _HOLD_NS
+                or t_ns[-1] > self.t_ns[-1] + _HOLD_NS):
             return None
         return np.column_stack([np.interp(t_ns, self.t_ns, self.xy[:, 0]),
                                 np.interp(t_ns, self.t_ns, self.xy[:, 1]),
@@ -741,7 +764,7 @@ def _pose_sources(data: RunData) -> list[_Poses]:
     return out
 
 
-def _pick_scans(pings: Sequence[Ping], n_turns: int) -> list[Scan]:
+def pick_scans(pings: Sequence[Ping], n_turns: int) -> list[Scan]:
     """Up to ``n_turns`` full turns spread over the log; without any, the widest sector sweeps."""
     scans = list(ScanAssembler().feed_all(pings))
     cands = [s for s in scans if s.kind == "turn"]
@@ -801,6 +824,10 @@ class TurnResult:
     robust_fix: str
     paper_corners: int
     paper_fix: str
+    reference_pose: NDArray[np.float64] | None = None
+    """``(x, y, yaw)`` of the pose source at the middle ping (map frame), or None."""
+    robust_fix_xy: NDArray[np.float64] | None = None
+    paper_fix_xy: NDArray[np.float64] | None = None
 
 
 def plot_sonar_turn(data: RunData, scan: Scan, k: int, path: Path) -> tuple[Plot, TurnResult]:
@@ -823,11 +850,13 @@ def plot_sonar_turn(data: RunData, scan: Scan, k: int, path: Path) -> tuple[Plot
 
     ext = extract_features(scan, mount, pc.lines, deskew=deskew, speed_of_sound_m_s=c_m_s)
     fix_txt = "no map (placeholder): no fix attempted" + (f"; {ext.reason}" if ext.reason else "")
+    fix_xy: NDArray[np.float64] | None = None
     if not data.map_placeholder:
         fix = pose_fix(ext, cfg.pool, yaw_prior_rad=yaw_ref if ref is not None else None,
                        config=pc.posefix)
         if fix.best is not None:
             h = fix.best
+            fix_xy = h.xy_m
             fix_txt = f"fix ({h.x_m:.2f}, {h.y_m:.2f}) m, ψ {math.degrees(h.yaw_rad):.1f}°"
             if ref is not None:
                 fix_txt += f"; {math.hypot(h.x_m - ref[0], h.y_m - ref[1]):.2f} m from the {source}"
@@ -930,7 +959,8 @@ def plot_sonar_turn(data: RunData, scan: Scan, k: int, path: Path) -> tuple[Plot
     elif data.map_placeholder:
         cap += " The log has no map, so no map is drawn and no fix is meaningful."
     return Plot(path.name, f"Sonar {scan.kind} {k} ({t_rel:.1f} s)", cap), TurnResult(
-        scan, source, len(ext.walls), len(ext.corners), fix_txt, len(res.corners), paper_fix)
+        scan, source, len(ext.walls), len(ext.corners), fix_txt, len(res.corners), paper_fix, ref, fix_xy,
+        None if data.map_placeholder else res.vehicle_xy_m)
 
 
 # ------------------------------------------------------------------------------------ page
@@ -1003,8 +1033,8 @@ def _summary_rows(data: RunData, turns: Sequence[TurnResult], gen_s: float) -> l
         rows.append(("sonar stream", ", ".join(f"{k} {v}" for k, v in sc.items())))
     if turns:
         rows.append(("sonar turns shown", "; ".join(
-            f"{t.scan.kind} at {(int(t.scan.t_ns[0]) - data.t0_ns) / 1e9:.0f} s: robust "
-            f"{t.robust_walls} walls {t.robust_corners} corners, paper {t.paper_corners} corners"
+            f"{t.scan.kind} at {(int(t.scan.t_ns[t.scan.n_pings // 2]) - data.t0_ns) / 1e9:.1f} s: robust "
+            f"{t.robust_walls} walls, {t.robust_corners} corners; paper {t.paper_corners} corners"
             for t in turns)))
     if data.map_placeholder:
         rows.append(("map", "placeholder (the recording has no map): sonar turns only; give a real map "
@@ -1084,8 +1114,6 @@ def _page(data: RunData, rows: Sequence[tuple[str, str]], plots: Sequence[Plot],
         parts.append("</ul>")
     parts.append("<h2>Details</h2>")
     if data.counters:
-        import json
-
         parts.append("<details><summary>Navigator counters</summary><pre>"
                      + e(json.dumps(data.counters, indent=1, default=str)) + "</pre></details>")
     parts.append("<details><summary>Effective configuration (TOML)</summary><pre>"
@@ -1101,15 +1129,27 @@ def _page(data: RunData, rows: Sequence[tuple[str, str]], plots: Sequence[Plot],
     return "\n".join(parts)
 
 
-def render(data: RunData, out_dir: str | Path, *, n_turns: int = 3) -> Path:
-    """Draw every plot the data supports into ``out_dir`` and write the page; returns its path."""
+@dataclass(frozen=True, eq=False)
+class ReportOutput:
+    """What :func:`render` wrote: the page, the plots drawn (in page order), those not drawn with
+    the reason, what the extractors found on each sonar turn, and the time it took (s)."""
+
+    page: Path
+    plots: tuple[Plot, ...]
+    skipped: tuple[tuple[str, str], ...]
+    turns: tuple[TurnResult, ...]
+    seconds: float
+
+
+def render(data: RunData, out_dir: str | Path, *, n_turns: int = 3) -> ReportOutput:
+    """Draw every plot the data supports into ``out_dir`` and write the page."""
     # One thread for BLAS and OpenMP: k-means (the paper's Step 6) on ~10³ points is 50× slower
     # with a thread pool fighting other processes for 2 cores (measured: 1.5 s against 0.02 s).
     with threadpool_limits(1):
         return _render(data, Path(out_dir), n_turns)
 
 
-def _render(data: RunData, out: Path, n_turns: int) -> Path:
+def _render(data: RunData, out: Path, n_turns: int) -> ReportOutput:
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     plots: list[Plot] = []
@@ -1128,7 +1168,7 @@ def _render(data: RunData, out: Path, n_turns: int) -> Path:
     turns: list[TurnResult] = []
     for old in out.glob("sonar_turn_*.png"):
         old.unlink()
-    scans = _pick_scans(data.pings, n_turns) if data.pings else []
+    scans = pick_scans(data.pings, n_turns) if data.pings and n_turns > 0 else []
     for k, scan in enumerate(scans, start=1):
         try:
             p, tres = plot_sonar_turn(data, scan, k, out / f"sonar_turn_{k}.png")
@@ -1137,7 +1177,7 @@ def _render(data: RunData, out: Path, n_turns: int) -> Path:
             continue
         plots.append(p)
         turns.append(tres)
-    if not scans:
+    if not scans and n_turns > 0:
         skipped.append(("Sonar turns", "no sonar pings in this log" if not data.pings else
                         f"{len(data.pings)} pings but no turn or sweep of at least 10 pings"))
     rows = _summary_rows(data, turns, time.perf_counter() - started)
@@ -1145,14 +1185,113 @@ def _render(data: RunData, out: Path, n_turns: int) -> Path:
     tmp = page.with_name(page.name + ".part")
     tmp.write_text(_page(data, rows, plots, skipped, out), encoding="utf-8")
     tmp.replace(page)
-    return page
+    return ReportOutput(page, tuple(plots), tuple(skipped), tuple(turns), time.perf_counter() - started)
 
 
 def write_report(result: ReplayResult, out_dir: str | Path) -> Path:
     """The report of a replay (module docstring); returns the HTML page's path."""
-    return render(load_run_data(result), out_dir)
+    return render(load_run_data(result), out_dir).page
 
 
 def write_report_for_log(log_path: str | Path, out_dir: str | Path) -> Path:
     """The report of a log as recorded, without replaying it; returns the HTML page's path."""
-    return render(load_run_data(log_path), out_dir)
+    return render(load_run_data(log_path), out_dir).page
+
+
+# ------------------------------------------------------------------------- browser check
+
+
+class BrowserError(Exception):
+    """Headless Chromium could not render the page (one line: the command's problem)."""
+
+
+@dataclass(frozen=True)
+class ImageState:
+    """One ``<img>`` of a rendered page: its ``data-file`` name and decoded size (0 × 0: broken)."""
+
+    file: str
+    natural_width: int
+    natural_height: int
+    complete: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.complete and self.natural_width > 0 and self.natural_height > 0
+
+
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--hide-scrollbars", "--mute-audio")
+"""Flags that run Chromium here and on CI (root, no display, no network)."""
+
+_PROBE_ID = "navfilter-image-check"
+_PROBE = ("<script>window.addEventListener('load', function () {"
+          "var imgs = Array.prototype.map.call(document.images, function (i) {"
+          "return {file: i.getAttribute('data-file') || i.getAttribute('src').slice(0, 40),"
+          " w: i.naturalWidth, h: i.naturalHeight, complete: i.complete}; });"
+          "var pre = document.createElement('pre'); pre.id = '" + _PROBE_ID + "';"
+          "pre.textContent = JSON.stringify({images: imgs,"
+          " height: document.documentElement.scrollHeight});"
+          "document.body.appendChild(pre); });</script>")
+
+
+def find_chromium() -> str | None:
+    """The Chromium executable (``chromium``, ``chromium-browser`` on PATH, or /usr/bin/chromium)."""
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+
+
+def _chromium(browser: str, args: Sequence[str], timeout_s: float) -> str:
+    with tempfile.TemporaryDirectory(prefix="navfilter-chromium-") as profile:
+        cmd = [browser, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+        except subprocess.TimeoutExpired:
+            raise BrowserError(f"{browser}: no answer within {timeout_s:g} s") from None
+        except OSError as e:
+            raise BrowserError(f"{browser}: {e}") from None
+    if done.returncode != 0:
+        tail = [ln for ln in done.stderr.splitlines() if "dbus" not in ln.lower()][-3:]
+        raise BrowserError(f"{browser} exited with {done.returncode}: {' | '.join(tail)}")
+    return done.stdout
+
+
+def render_in_browser(page: str | Path, png: str | Path | None = None, *, browser: str | None = None,
+                      width_px: int = 1280, timeout_s: float = 120.0) -> list[ImageState]:
+    """Load ``page`` in headless Chromium; every ``<img>``'s decoded size, and a screenshot.
+
+    The page is loaded from a copy beside it (so relative references resolve alike) with a script
+    that, after the load event, writes each image's ``naturalWidth``/``naturalHeight`` into the DOM,
+    read back with ``--dump-dom``. With ``png`` the page itself is then captured whole
+    (``--screenshot`` with the window as tall as the page). Raises :class:`BrowserError` when there
+    is no Chromium or it fails.
+    """
+    exe = browser or find_chromium()
+    if exe is None:
+        raise BrowserError("no Chromium found (install the Debian package chromium)")
+    src = Path(page).resolve()
+    probe = src.with_name(f".{src.stem}-probe-{os.getpid()}.html")
+    text = src.read_text(encoding="utf-8")
+    cut = text.rfind("</body>")
+    probe.write_text(text[:cut] + _PROBE + text[cut:] if cut >= 0 else text + _PROBE, encoding="utf-8")
+    try:
+        dom = _chromium(exe, ["--virtual-time-budget=10000", "--dump-dom", probe.as_uri()], timeout_s)
+    finally:
+        probe.unlink(missing_ok=True)
+    start = dom.find(f'<pre id="{_PROBE_ID}">')
+    if start < 0:
+        raise BrowserError(f"{exe}: the page's load event never ran (no image report in the DOM)")
+    body = dom[dom.index(">", start) + 1: dom.index("</pre>", start)]
+    found = json.loads(html.unescape(body))
+    states = [ImageState(str(i["file"]), int(i["w"]), int(i["h"]), bool(i["complete"]))
+              for i in found["images"]]
+    if png is not None:
+        height = max(600, min(int(found.get("height", 4000)) + 40, 30000))
+        _chromium(exe, ["--virtual-time-budget=10000", f"--window-size={width_px},{height}",
+                        f"--screenshot={Path(png).resolve()}", src.as_uri()], timeout_s)
+        if not Path(png).exists():
+            raise BrowserError(f"{exe}: no screenshot written to {png}")
+    return states
