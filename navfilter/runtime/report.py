@@ -54,8 +54,9 @@ one).
 Frames in the plots: seen from above, x to the right and y **downward** (the map and body frames
 are NED/FRD, yaw clockwise), so the drawings are not mirrored.
 
-Cost: a 60 s simulated log gives its report in about 3 s on the 2-core development machine
-(``tests/test_report.py`` prints nothing about speed; measure with ``bench`` or by hand).
+Cost (measured on the 2-core development machine): a 60 s simulated lawnmower log gives its 8
+plots and the page in 2.6 s of CPU (reading the log 0.5 s, three sonar turns 0.5 s each); BLAS and
+OpenMP are held to one thread meanwhile (:func:`render`). ``bench/report_demo.py`` prints it.
 """
 
 from __future__ import annotations
@@ -547,6 +548,16 @@ def plot_errors(data: RunData, path: Path) -> Plot | str:
 # ---------------------------------------------------------------------------- NIS and NEES
 
 
+def _without_innovation(data: RunData) -> str:
+    """A sentence on the updates that carry no innovation (the particle filter's echo likelihood
+    weights), which the NIS and innovation plots cannot show."""
+    empty = Counter(_kind(r.landmark_id) for r in data.reports if not r.innovation.size)
+    if not empty:
+        return ""
+    return (" Not shown: " + ", ".join(f"{n} {k} updates" for k, n in empty.most_common())
+            + " without an innovation (likelihood weightings of the particles, not Kalman updates).")
+
+
 def _kinds(reports: Sequence[UpdateReport]) -> list[str]:
     order = ["compass", "depth", "wall", "corner", "echoes"]
     present = Counter(_kind(r.landmark_id) for r in reports)
@@ -556,7 +567,7 @@ def _kinds(reports: Sequence[UpdateReport]) -> list[str]:
 def plot_nis(data: RunData, path: Path) -> Plot | str:
     reps = [r for r in data.reports if r.innovation.size]
     if not reps:
-        return "no update reports (/filter/updates) in this run"
+        return "no update reports with an innovation in this run." + _without_innovation(data)
     kinds = _kinds(reps)
     gate_p = float(data.config.pipeline_config().gate_probability)
     fig = Figure(figsize=(11, 2.3 * len(kinds) + 0.9))
@@ -612,7 +623,7 @@ def plot_nis(data: RunData, path: Path) -> Plot | str:
         "of them between the dashed lines, with a mean of about m. Values crowding above the upper "
         "line mean the filter is overconfident or the measurement noise too small; values crowding "
         "below the lower line mean it is too cautious. Red crosses are updates the gate (dotted) or "
-        "another check rejected."))
+        "another check rejected." + _without_innovation(data)))
 
 
 def plot_nees(data: RunData, path: Path) -> Plot | str:
@@ -666,7 +677,7 @@ def plot_nees(data: RunData, path: Path) -> Plot | str:
 def plot_innovations(data: RunData, path: Path) -> Plot | str:
     reps = [r for r in data.reports if r.innovation.size]
     if not reps:
-        return "no update reports (/filter/updates) in this run"
+        return "no update reports with an innovation in this run." + _without_innovation(data)
     panels: list[tuple[str, int, str, float]] = []
     for kind in _kinds(reps):
         comps = _COMPONENTS.get(kind)
@@ -724,7 +735,8 @@ def plot_innovations(data: RunData, path: Path) -> Plot | str:
         "walls apart), with thin lines at ±1.96 √S, the 95 % range the filter expects. Innovations "
         "should scatter around zero inside the lines. An offset that persists points at a bias (a "
         "map that is off, a miscalibrated compass); a trend, at drift; a wall whose dots sit outside "
-        "the lines, at a wrong association or a wall that the map places wrongly."))
+        "the lines, at a wrong association or a wall that the map places wrongly."
+        + _without_innovation(data)))
 
 
 # ----------------------------------------------------------------------------- sonar turns
