@@ -66,6 +66,7 @@ def score_vpe(received: list[tuple[int, dict[str, Any]]], scenario: VehicleScena
         rows.append({"t_s": (t_rx - t0_ns) / NS, "x": f["x"], "y": f["y"], "yaw": f["yaw"],
                      "truth_x": north, "truth_y": east, "truth_yaw": yaw,
                      "error_m": math.hypot(f["x"] - north, f["y"] - east), "yaw_error_deg": dyaw,
+                     "sigma_m": math.sqrt(max(f["covariance"][0], f["covariance"][6])),
                      "reset_counter": f.get("reset_counter", 0)})
     if not rows:
         return VpeScore(0, math.nan, math.nan, math.nan, math.nan, None, 0.0, math.inf, False, 0), rows
