@@ -129,6 +129,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate_log(args: argparse.Namespace) -> int:
+    from navfilter.runtime.simlog import write_sim_log
+
+    try:
+        path = write_sim_log(args.out, args.scenario, args.seed, duration_s=args.duration,
+                             overrides=_overrides(args))
+    except KeyError as e:
+        raise UsageError(str(e.args[0])) from None
+    size_mb = Path(path).stat().st_size / 1e6
+    print(f"wrote {path} ({size_mb:.1f} MB): scenario {args.scenario}, seed {args.seed}")
+    return 0
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from navfilter.runtime import emulate  # I/O: emulators only when simulating
     from navfilter.runtime.vehiclesim import get_scenario
@@ -242,6 +255,15 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--report", metavar="DIR", help="also write the log's report (sonar turns, both "
                                                     "extractors) there")
     pv.set_defaults(func=cmd_import_pingviewer)
+
+    sl = sub.add_parser("simulate-log", help="a simulated run written as a log with its ground truth")
+    sl.add_argument("--scenario", default="lawnmower", help="vehicle scenario (default lawnmower)")
+    sl.add_argument("--seed", type=int, default=0)
+    sl.add_argument("--duration", type=float, metavar="S", help="seconds (default: the scenario's)")
+    sl.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override any run-config key")
+    sl.add_argument("--filter", choices=("ekf", "pf"), help="override filter.type")
+    sl.add_argument("--out", required=True, metavar="LOG.mcap")
+    sl.set_defaults(func=cmd_simulate_log)
 
     e = sub.add_parser("sim", help="emulate a vehicle (Ping360 and ArduSub) driven by a scenario")
     e.add_argument("--scenario", default="lawnmower", help="vehicle scenario (default lawnmower)")
