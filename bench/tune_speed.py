@@ -5,7 +5,9 @@ The same logs, trials, seed and ``in_flight`` for both, so both evaluate exactly
 its trials do not depend on the number of workers). Each run is timed twice: the whole call (local
 cluster start-up, log checks, baseline, trials) and the trial phase alone. Repeats alternate the
 order (1, 2 / 2, 1 / ...) so that a change in the machine's load does not favour one side; the
-medians are printed, with the load average, since the machine is shared.
+medians are printed, with the load average, since the machine is shared. Per run it also prints
+the replays' summed wall time (divided by the trial phase: how many ran at once) and summed CPU
+time: replays that take more wall than CPU time were waiting for a core that others held.
 
     .venv/bin/python bench/tune_speed.py [--trials 12] [--repeats 3] [--logs A.mcap B.mcap]
 
@@ -68,9 +70,11 @@ def main() -> None:
             sig = signature(r)
             if sigs.setdefault(w, sig) != sig or sigs.get(3 - w, sig) != sig:
                 raise SystemExit("the trials differ between runs: tune is not deterministic here")
+            busy = sum(s.wall_s for row in r.rows for s in row.scores)
+            cpu = sum(s.cpu_s for row in r.rows for s in row.scores)
             print(f"repeat {rep + 1}, {w} worker{'s' if w > 1 else ' '}: whole run {wall:6.1f} s, trials "
-                  f"{r.trials_wall_s:6.1f} s (best objective {r.best.value:.4f}); load average "
-                  f"{os.getloadavg()[0]:.2f}", flush=True)
+                  f"{r.trials_wall_s:6.1f} s; replays {busy:6.1f} s wall ({busy / r.trials_wall_s:.2f} at "
+                  f"once), {cpu:6.1f} s CPU; load average {os.getloadavg()[0]:.2f}", flush=True)
     m1, m2 = statistics.median(total[1]), statistics.median(total[2])
     p1, p2 = statistics.median(phase[1]), statistics.median(phase[2])
     print(f"identical trials with 1 and 2 workers: yes ({args.trials} trials, same parameters and values)")

@@ -99,10 +99,10 @@ def test_objective_is_a_direct_replay(run: tuple[TuneResult, list[str], Path], l
 
 
 def _strip_wall(a: LogScore, b: LogScore) -> LogScore:
-    """``b`` with ``a``'s wall time (the only field that may differ between two replays)."""
+    """``b`` with ``a``'s wall and CPU time (the only fields that may differ between two replays)."""
     import dataclasses
 
-    return dataclasses.replace(b, wall_s=a.wall_s)
+    return dataclasses.replace(b, wall_s=a.wall_s, cpu_s=a.cpu_s)
 
 
 @pytest.mark.slow

@@ -286,7 +286,7 @@ class LogScore:
     ``rmse_m``, ``p95_m``, ``yaw_rmse_deg``: of the fixed estimates against the truth (NaN without
     truth or without a fixed estimate); ``fixed_fraction``: of the estimates within the truth's
     span (all of them without truth); ``anis``: ``Σ nis / Σ dof`` of the sonar updates (NaN
-    without one).
+    without one); ``wall_s``, ``cpu_s``: the replay's wall-clock and CPU time on its worker.
     """
 
     log: str
@@ -301,6 +301,7 @@ class LogScore:
     n_updates: int
     resets: int
     wall_s: float
+    cpu_s: float = math.nan
 
 
 def score_log(log: str, overrides: Overrides) -> LogScore:
@@ -321,19 +322,19 @@ def score_log(log: str, overrides: Overrides) -> LogScore:
             dof_sum += int(r.innovation.shape[0])
             n_updates += 1
 
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), time.process_time()
     res = replay(log, overrides=dict(overrides), log_out=None, on_output=collect)
-    wall_s = time.perf_counter() - started
+    wall_s, cpu_s = time.perf_counter() - started, time.process_time() - cpu0
     tr = res.replayed
     resets = int(res.counters.get("pipeline", {}).get("resets", 0))
     anis = nis_sum / dof_sum if dof_sum else math.nan
     if res.truth is not None:
         a = Accuracy.of(tr, res.truth)
         return LogScore(log, True, tr.n, a.n, a.fixed_fraction, a.rmse_m, a.p95_m, a.yaw_rmse_deg,
-                        anis, n_updates, resets, wall_s)
+                        anis, n_updates, resets, wall_s, cpu_s)
     frac = float(np.mean(tr.fixed)) if tr.n else 0.0
     return LogScore(log, False, tr.n, int(tr.fixed.sum()), frac, math.nan, math.nan, math.nan,
-                    anis, n_updates, resets, wall_s)
+                    anis, n_updates, resets, wall_s, cpu_s)
 
 
 @dataclass(frozen=True)
@@ -494,7 +495,10 @@ def _client(workers: int, scheduler: str | None) -> Iterator[Any]:
         with client:
             yield client
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    # No dashboard; the scheduler's HTTP server (always started) on any free local port, so that a
+    # second cluster on the machine neither collides nor warns.
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
