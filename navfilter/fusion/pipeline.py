@@ -445,6 +445,9 @@ class NavigationPipeline:
         self._gyro_bias = GyroBiasTracker(c.gyro_bias) if c.gyro_bias is not None else None
         self._reset_state()
         self.first_fix_t_ns: int | None = None
+        self.extractions: collections.deque[tuple[int, Extraction]] = collections.deque(maxlen=16)
+        """The latest sectors' features ``(t_ref_ns, Extraction)``, body frame, for a caller to
+        record (it may pop them); only the newest 16 are kept."""
 
     @classmethod
     def with_ekf(cls, config: PipelineConfig, noise: ImuMotionNoise | None = None
@@ -1176,6 +1179,7 @@ class NavigationPipeline:
             sens = _Sensitivity(deskew_velocity(deskew, dt_pings, yaw_ref), gs)
         ext = inflate_extraction(stamp_extraction(ext, t_ref), c.wall_sigma_m, c.wall_sigma_rad,
                                  c.corner_sigma_m)
+        self.extractions.append((t_ref, ext))
         return ext, echoes, sens
 
     def _refit_walls(

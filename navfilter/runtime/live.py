@@ -32,6 +32,7 @@ from navfilter.runtime.navigator import Navigator, SendSchedule, Source
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig
 from sonar.device import DeviceConfig, Ping360Link, ScanSettings
+from sonar.features import Extraction
 from sonar.ping import Ping
 
 log = logging.getLogger(__name__)
@@ -88,6 +89,9 @@ class RecordingHooks:
         if out.reports:
             self.rec.reports(out.t_ns, out.reports)
 
+    def features(self, t_ns: int, ext: Extraction, pose: tuple[float, float, float] | None) -> None:
+        self.rec.features(t_ns, ext, pose)
+
 
 class LiveRun:
     """One onboard run: links, navigator, sender and recorder (module docstring)."""
@@ -108,7 +112,8 @@ class LiveRun:
                                      flush_period_s=cfg.record.flush_period_s)
             hooks = RecordingHooks(self.recorder, cfg)
         self.nav = Navigator(cfg, on_event=hooks.event if hooks else None,
-                             on_output=hooks.output if hooks else None)
+                             on_output=hooks.output if hooks else None,
+                             on_features=hooks.features if hooks else None)
         self.sonar = Ping360Link(device_config(cfg), lambda t, d: self.queue.put(("sonar", t, d)),
                                  clock=clock)
         self.mavlink = MavlinkLink(link_config(cfg), lambda t, d: self.queue.put(("mavlink", t, d)),

@@ -39,6 +39,7 @@ from navfilter.core.state import State
 from navfilter.fusion.pipeline import NavigationPipeline, StepOutput
 from navfilter.runtime.ingest import MavlinkIngest, SonarIngest
 from navfilter.runtime.runconfig import RunConfig
+from sonar.features import Extraction
 from sonar.ping import Ping
 
 Source = Literal["sonar", "mavlink"]
@@ -106,7 +107,9 @@ class Navigator:
 
     def __init__(self, cfg: RunConfig, *,
                  on_event: Callable[[Ping | Sample], None] | None = None,
-                 on_output: Callable[[StepOutput], None] | None = None) -> None:
+                 on_output: Callable[[StepOutput], None] | None = None,
+                 on_features: Callable[[int, Extraction, tuple[float, float, float] | None], None]
+                 | None = None) -> None:
         self.cfg = cfg
         self.pipeline = build_pipeline(cfg)
         self.sonar = SonarIngest()
@@ -115,6 +118,7 @@ class Navigator:
                                      water_density_kg_m3=mv.water_density_kg_m3)
         self.on_event = on_event
         self.on_output = on_output
+        self.on_features = on_features
         self.t_last_ns: int | None = None
         self.latest: StepOutput | None = None
         self.attitude: AttitudeSample | None = None
@@ -149,6 +153,15 @@ class Navigator:
             self.latest = out
             if self.on_output is not None:
                 self.on_output(out)
+        ext = self.pipeline.extractions
+        while ext:
+            t_ref, features = ext.popleft()
+            if self.on_features is not None:
+                pose = None
+                if self.latest is not None and self.latest.fixed:
+                    x = self.latest.belief.x
+                    pose = (float(x[State.X]), float(x[State.Y]), float(x[State.YAW]))
+                self.on_features(t_ref, features, pose)
         return Fed(tuple(pings), tuple(samples), tuple(outputs))
 
     @property

@@ -254,7 +254,8 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
             if on_output is not None:
                 on_output(o)
 
-        nav = Navigator(cfg, on_event=hooks.event if hooks else None, on_output=output)
+        nav = Navigator(cfg, on_event=hooks.event if hooks else None, on_output=output,
+                        on_features=hooks.features if hooks else None)
         started = time.perf_counter()
         try:
             t0, t1, chunks = _feed(lf, nav, rec, progress)

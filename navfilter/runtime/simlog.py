@@ -72,7 +72,7 @@ def write_sim_log(path: str | Path, scenario: str | VehicleScenario, seed: int, 
     rec = Recorder(tmp, config_toml=cfg.to_toml(), overwrite=True,
                    metadata={**run_metadata(cfg, "simulation"), "scenario": sc.name, "seed": str(seed)})
     hooks = RecordingHooks(rec, cfg)
-    nav = Navigator(cfg, on_event=hooks.event, on_output=hooks.output)
+    nav = Navigator(cfg, on_event=hooks.event, on_output=hooks.output, on_features=hooks.features)
     schedule = SendSchedule(cfg.output.rate_hz)
     truth_ns = round(truth_period_s * 1e9)
     next_truth = run.t0_ns

@@ -1,0 +1,67 @@
+"""Replay speed as a multiple of real time, EKF and particle filter, on a 10-minute log.
+
+The log is a simulated lawnmower (``navfilter simulate-log``, cached under ``out/bench/``): 600 s of
+Ping360 frames and MAVLink bytes. Each filter replays it from the raw bytes (decoding included, no
+new log written) ``--repeats`` times; the median wall time gives the speed. Goals (issue 5): EKF ≥
+300×, PF (5 000 particles) ≥ 30×. A profile of the EKF replay's top functions follows, to show where
+the time goes.
+
+    .venv/bin/python bench/replay_speed.py [--minutes 10] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import statistics
+import time
+from pathlib import Path
+
+from navfilter.runtime.replay import Accuracy, replay
+from navfilter.runtime.simlog import write_sim_log
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--particles", type=int, default=5000)
+    args = ap.parse_args()
+    path = Path("out/bench") / f"lawnmower-{args.minutes:g}min.mcap"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        t = time.perf_counter()
+        write_sim_log(path, "lawnmower", 0, duration_s=args.minutes * 60.0)
+        print(f"wrote {path} in {time.perf_counter() - t:.0f} s")
+    cases = {"EKF": {}, f"PF {args.particles}": {("filter", "type"): "pf",
+                                                  ("filter", "particles"): args.particles}}
+    print(f"{'filter':<10}{'log s':>8}{'wall s (median)':>18}{'× real time':>14}{'RMSE m':>9}{'p95 m':>8}")
+    speeds = {}
+    for name, ov in cases.items():
+        walls = []
+        for _ in range(args.repeats if name == "EKF" else 1):
+            t = time.perf_counter()
+            r = replay(path, overrides=ov)
+            walls.append(time.perf_counter() - t)
+        wall = statistics.median(walls)
+        acc = Accuracy.of(r.replayed, r.truth, skip_s=10.0) if r.truth is not None else None
+        speeds[name] = r.log_span_s / wall
+        print(f"{name:<10}{r.log_span_s:>8.0f}{wall:>18.2f}{speeds[name]:>14.1f}"
+              f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}")
+    ekf, pf = speeds.values()
+    print(f"EKF/PF speed ratio {ekf / pf:.1f}×; goals: EKF ≥ 300× ({'met' if ekf >= 300 else 'NOT met'}), "
+          f"PF ≥ 30× ({'met' if pf >= 30 else 'NOT met'})")
+    prof = cProfile.Profile()
+    prof.enable()
+    replay(path)
+    prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(12)
+    print("\nEKF replay profile (top 12 by own time):")
+    print("\n".join(out.getvalue().splitlines()[6:]))
+
+
+if __name__ == "__main__":
+    main()
