@@ -487,7 +487,9 @@ class NavigationPipeline:
         self._echo_count = 0
         self._echo_window: collections.deque[tuple[int, bool]] = collections.deque()
         self._ranges_cache: dict[tuple[int, int], NDArray[np.float64]] = {}
-        self._pings: list[Ping] = []
+        self._pings: collections.deque[Ping] = collections.deque()
+        self._steps: collections.deque[int] = collections.deque()  # head travel between them
+        self._travel = 0
         self._good_ns: int | None = None
         self._bad_since_ns: int | None = None
         self._lost = False
@@ -847,22 +849,23 @@ class NavigationPipeline:
         except SonarError:
             self.counters.pings_dropped += 1
             return []
-        if self._pings and (p.sample_period_ticks != self._pings[-1].sample_period_ticks
-                            or p.n_samples != self._pings[-1].n_samples):
-            self._pings = []  # a fix window never mixes settings
+        pings = self._pings
+        if pings and (p.sample_period_ticks != pings[-1].sample_period_ticks
+                      or p.n_samples != pings[-1].n_samples):
+            pings.clear()  # a fix window never mixes settings
+            self._steps.clear()
+            self._travel = 0
         if p.n_samples:
-            self._pings.append(p)
-        # Keep the last fix_window_grad of head travel.
-        travel = 0
-        i = len(self._pings) - 1
-        while i > 0:
-            d = (self._pings[i].angle_grad - self._pings[i - 1].angle_grad) % GRAD_PER_TURN
-            travel += min(d, GRAD_PER_TURN - d)
-            if travel > self.config.fix_window_grad:
-                break
-            i -= 1
-        if i > 0:
-            del self._pings[:i]
+            if pings:
+                d = (p.angle_grad - pings[-1].angle_grad) % GRAD_PER_TURN
+                d = min(d, GRAD_PER_TURN - d)
+                self._steps.append(d)
+                self._travel += d
+            pings.append(p)
+        # Keep the last fix_window_grad of head travel (a running sum: this runs every ping).
+        while self._travel > self.config.fix_window_grad:
+            self._travel -= self._steps.popleft()
+            pings.popleft()
         return sectors
 
     def _last_grad(self, pings: list[Ping], grad: int) -> list[Ping]:
