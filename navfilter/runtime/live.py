@@ -11,7 +11,8 @@ reaches the autopilot at once. When the estimate is not valid nothing is sent
 (:meth:`Navigator.valid`).
 
 Shutdown: SIGINT or SIGTERM stop the loop; the links are stopped and the log finished. A SIGKILL
-leaves a log whose chunks up to the last flush (``record.flush_period_s``) are complete.
+or a power cut leaves a log whose chunks up to the last flush (``record.flush_period_s``, then
+fsync) are complete.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from imu.decode import AttitudeSample
 from imu.link import LinkConfig, MavlinkLink
 from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.navigator import Navigator, SendSchedule, Source
@@ -81,7 +83,7 @@ class RecordingHooks:
     def event(self, ev: Any) -> None:
         if isinstance(ev, Ping):
             self.rec.ping(ev, self.cfg.sonar.mount, self.cfg.sonar.speed_of_sound_m_s)
-        elif type(ev).__name__ == "AttitudeSample":
+        elif isinstance(ev, AttitudeSample):
             self.rec.attitude(ev)
 
     def output(self, out: StepOutput) -> None:
@@ -107,9 +109,11 @@ class LiveRun:
         if cfg.record.enabled:
             self.path = log_path(cfg)
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            # fsync after each flush (in the recorder's own thread): a power cut, unlike a
+            # SIGKILL, also loses what the OS had not yet written, up to ~30 s without it.
             self.recorder = Recorder(self.path, config_toml=cfg.to_toml(),
                                      metadata=run_metadata(cfg, "live"),
-                                     flush_period_s=cfg.record.flush_period_s)
+                                     flush_period_s=cfg.record.flush_period_s, fsync=True)
             hooks = RecordingHooks(self.recorder, cfg)
         self.nav = Navigator(cfg, on_event=hooks.event if hooks else None,
                              on_output=hooks.output if hooks else None,
