@@ -137,10 +137,13 @@ def test_objective_numbers() -> None:
 
 def test_search_spaces(tmp_path: Path) -> None:
     keys = filter_keys()
-    for space in BUILTIN_SPACES.values():  # every built-in key exists and its default is inside
+    for name, space in BUILTIN_SPACES.items():  # every built-in key exists and its default is inside
         for p in space:
             assert p.name in keys
-            assert p.low <= keys[p.name] <= p.high or p.name == "sector_grad"  # 100 here, 20 for the PF
+            if p.kind == "choice":
+                assert keys[p.name] in p.choices
+            elif (name, p.name) != ("pf", "sector_grad"):  # 100 here; the PF's own default is 20
+                assert p.low <= keys[p.name] <= p.high
     f = tmp_path / "space.toml"
     f.write_text('[wall_sigma_m]\nlow = 0.01\nhigh = 0.1\nlog = true\n[sector_grad]\nlow = 20\nhigh = 60\n'
                  '[ekf_sonar]\nchoices = ["walls", "echoes"]\n[particles]\nlow = 1000\nhigh = 4000\n')

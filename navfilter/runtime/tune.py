@@ -4,9 +4,10 @@ What is searched
 ----------------
 ``[filter]`` keys of the run config (:mod:`navfilter.runtime.runconfig`): any plain
 :class:`~navfilter.fusion.pipeline.PipelineConfig` field by name, and ``particles``. A search space
-is a tuple of :class:`Param`; :data:`BUILTIN_SPACES` has one for the EKF (measurement noise
-floors, compass noise, gates, fix covariances, the lost test) and one for the particle filter
-(particle count, its velocity process noise, fix thresholds, sector size, compass noise, gate).
+is a tuple of :class:`Param`; :data:`BUILTIN_SPACES` has one for the EKF (sector size, the
+de-skewed walls' velocity coupling, measurement noise floors, compass noise, gates, fix
+covariances, the lost test) and one for the particle filter (particle count, its velocity process
+noise, fix thresholds, sector size, compass noise, gate).
 ``--params FILE`` reads a TOML file with one table per key::
 
     [wall_sigma_m]            # float: low, high, optional log = true, optional step
@@ -162,9 +163,11 @@ def _f(name: str, low: float, high: float, log: bool = True) -> Param:
 
 
 BUILTIN_SPACES: dict[str, tuple[Param, ...]] = {
-    # Defaults (PipelineConfig) all lie inside: 0.015 m, 0.8°, 0.03 m, 0.5°, 5°, 0.997, 0.05 m,
-    # 2°, 60°, 6.
+    # The PipelineConfig defaults lie inside each range. Besides the noise and the gates, the sector
+    # size (how often walls come in) and how de-skewed walls couple to the velocity.
     "ekf": (
+        Param("sector_grad", "int", 40, 200),
+        Param("wall_normal_velocity_only", "choice", choices=(True, False)),
         _f("wall_sigma_m", 0.003, 0.15),
         _f("wall_sigma_rad", math.radians(0.1), math.radians(5.0)),
         _f("corner_sigma_m", 0.005, 0.3),
