@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 from navfilter.core.gating import nis as nis_of
 from navfilter.core.measurement import Measurement, UpdateReport
@@ -40,7 +41,15 @@ from navfilter.core.state import ANGULAR_STATES, DIM, Belief, is_symmetric_pd
 
 __all__ = ["EkfEstimator"]
 
-_ANG = list(ANGULAR_STATES)
+_ANG = [int(i) for i in ANGULAR_STATES]
+_potrf = lapack.dpotrf
+
+
+def _min_eig(Q: NDArray[np.float64]) -> float:
+    """Smallest eigenvalue of a symmetric ``Q`` (NaN-safe: −inf when not finite)."""
+    if not np.all(np.isfinite(Q)):
+        return -math.inf
+    return float(np.linalg.eigvalsh(0.5 * (Q + Q.T))[0])
 _COUNTERS = (
     "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
     "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
@@ -132,6 +141,7 @@ class EkfEstimator:
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._q_dt = math.nan
         self._q = np.zeros((DIM, DIM))
+        self._q_min_eig = 0.0
         self._set(belief)
 
     # State -------------------------------------------------------------------------------
@@ -146,8 +156,9 @@ class EkfEstimator:
     def belief(self) -> Belief:
         """The current belief (validated, immutable)."""
         if self._belief is None:
-            # _accept_step checked the arrays: finite, wrapped, P exactly symmetric and SPD.
-            self._belief = Belief._trusted(self._t_ns, self._kf.x, self._kf.P)
+            # _accept_step checked the arrays (finite, wrapped, P exactly symmetric and SPD) and
+            # froze them; nothing writes into them afterwards, so the belief may share them.
+            self._belief = Belief._trusted(self._t_ns, self._kf.x, self._kf.P, copy=False)
         return self._belief
 
     @property
@@ -188,11 +199,12 @@ class EkfEstimator:
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
         if dt != self._q_dt or self.motion.Q_DEPENDS_ON_STATE:
             self._q, self._q_dt = self.motion.Q(x0, u, dt), dt
+            self._q_min_eig = _min_eig(self._q)
         kf.Q = self._q
         kf.dt_s = dt
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
-            ok = self._accept_step(x0, P0)
+            ok = self._accept_step(x0, P0, q_min_eig=self._q_min_eig)
         if not ok:
             self._counters["numerical"] += 1
             return self.belief
@@ -215,7 +227,7 @@ class EkfEstimator:
         bad = ""
         if z.shape != (k,) or R.shape != (k, k):
             bad = f"shape: z {z.shape}, R {R.shape}, model needs ({k},)"
-        elif not (np.isfinite(z).all() and np.isfinite(R).all()):
+        elif not math.isfinite(float(z.sum()) + float(R.sum())):  # one test for NaN and inf
             bad = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
         elif not _small_spd(R):
             bad = f"R is not symmetric positive definite: {R.tolist()}"
@@ -227,7 +239,7 @@ class EkfEstimator:
         H = model.jacobian(x0)
         z_hat = model.h(x0)
         y = model.residual(z, z_hat)
-        S = H @ P0 @ H.T + R
+        S = H @ (P0 @ H.T) + R
         S = 0.5 * (S + S.T)
         nis = _small_nis(y, S)
         if not math.isfinite(nis):
@@ -236,10 +248,12 @@ class EkfEstimator:
         if nis > m.gate_chi2:
             return self._reject(m, "rejected_gate",
                                 f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
+        # filterpy recomputes S, K and the Joseph update from H, ẑ and the residual; the
+        # residual already computed is handed back rather than recomputed.
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: z_hat, R=R,
-                      residual=model.residual)
-            ok = self._accept_step(x0, P0)
+                      residual=lambda _z, _zh: y)
+            ok = self._accept_step(x0, P0, check_pd=True)
         if not ok:
             return self._reject(m, "rejected_numerical",
                                 "update gave a non-finite state or a covariance that is not SPD",
@@ -249,24 +263,38 @@ class EkfEstimator:
 
     # Guards ------------------------------------------------------------------------------
 
-    def _accept_step(self, x0: NDArray[np.float64], P0: NDArray[np.float64]) -> bool:
-        """Symmetrise P and wrap the angles of the filter's new state; undo it when unusable."""
+    def _accept_step(self, x0: NDArray[np.float64], P0: NDArray[np.float64],
+                     q_min_eig: float = 0.0, check_pd: bool = False) -> bool:
+        """Symmetrise P and wrap the angles of the filter's new state; undo it when unusable.
+
+        ``q_min_eig``: smallest eigenvalue of the ``Q`` just added (predict). ``F P Fᵀ`` of a
+        positive definite ``P`` is positive semi-definite up to rounding of order
+        ``n·ε·tr(P)``; a ``Q`` whose smallest eigenvalue exceeds that by far makes the sum
+        positive definite, and the Cholesky test is skipped (a predict at the IMU rate). Then a
+        finite trace is enough for a finite ``P`` (``|P_ij| ≤ √(P_ii P_jj)``); otherwise
+        LAPACK's Cholesky decides, and it fails on NaN and inf too.
+        """
         kf = self._kf
-        x = np.asarray(kf.x, dtype=np.float64).reshape(DIM)
-        P = np.asarray(kf.P, dtype=np.float64)
+        x = kf.x
+        if x.shape != (DIM,) or x.dtype != np.float64 or not x.flags.writeable:
+            x = np.array(x, dtype=np.float64).reshape(DIM)
+        P = kf.P
         P = 0.5 * (P + P.T)
         _wrap_angles(x)
         # One reduction catches NaN and inf anywhere (an overflowing sum is rejected too, which
-        # is right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky.
-        ok = math.isfinite(float(x.sum()) + float(P.sum()))
-        if ok:
-            try:
-                np.linalg.cholesky(P)
-            except np.linalg.LinAlgError:
-                ok = False
+        # is right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky
+        # (LAPACK's dpotrf directly: numpy's wrapper costs 4x more on a 9x9).
+        tr = float(P.trace())
+        ok = math.isfinite(float(x.sum()) + tr)
+        if ok and (check_pd or not q_min_eig > 1e-9 * tr):
+            ok = _potrf(P, lower=1, clean=0)[1] == 0
         if not ok:
             kf.x, kf.P = x0, P0
             return False
+        # The belief shares these arrays (read-only): filterpy never writes into kf.x or kf.P,
+        # it replaces them, so no copy is needed when the belief is read.
+        x.setflags(write=False)
+        P.setflags(write=False)
         kf.x, kf.P = x, P
         self._belief = None
         return True

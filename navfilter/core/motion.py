@@ -65,6 +65,14 @@ STANDARD_GRAVITY_MPS2 = 9.80665
 _X, _Y, _YAW, _VX, _VY = State.X, State.Y, State.YAW, State.VX, State.VY
 _HDG, _BAX, _BAY, _Z = State.HDG_OFF, State.BAX, State.BAY, State.Z
 
+_EYE = np.eye(DIM)
+_F_IDX = tuple(np.array(ix, dtype=np.intp) for ix in zip(
+    (_X, _VX), (_Y, _VY), (_VX, _VX), (_VY, _VY),
+    (_X, _YAW), (_Y, _YAW), (_VX, _YAW), (_VY, _YAW),
+    (_X, _BAX), (_X, _BAY), (_Y, _BAX), (_Y, _BAY),
+    (_VX, _BAX), (_VX, _BAY), (_VY, _BAX), (_VY, _BAY), strict=True))
+"""Row and column indices of F's non-identity entries (see ``F``)."""
+
 
 @dataclass(frozen=True, eq=False)
 class MotionInput:
@@ -241,17 +249,14 @@ class ImuDrivenPlanar:
         ey = float(u.accel_body_mps2[1] - x[_BAY])
         amx = c * ex - s * ey
         amy = s * ex + c * ey
-        F = np.eye(DIM)
-        F[_X, _VX] = F[_Y, _VY] = phi1
-        F[_VX, _VX] = F[_VY, _VY] = decay
-        # J a_m = (−a_my, a_mx)
-        F[_X, _YAW], F[_Y, _YAW] = -phi2 * amy, phi2 * amx
-        F[_VX, _YAW], F[_VY, _YAW] = -phi1 * amy, phi1 * amx
-        # −φ R(ψ_m) for the bias columns
-        F[_X, _BAX], F[_X, _BAY] = -phi2 * c, phi2 * s
-        F[_Y, _BAX], F[_Y, _BAY] = -phi2 * s, -phi2 * c
-        F[_VX, _BAX], F[_VX, _BAY] = -phi1 * c, phi1 * s
-        F[_VY, _BAX], F[_VY, _BAY] = -phi1 * s, -phi1 * c
+        F = _EYE.copy()
+        # One fancy assignment into the identity (the EKF's hot path), in the order of _F_IDX:
+        # φ₁ I and e^{−cΔt} I on the velocity; J a_m = (−a_my, a_mx) on the yaw column; −φ R(ψ_m)
+        # on the bias columns.
+        F[_F_IDX] = (phi1, phi1, decay, decay,
+                     -phi2 * amy, phi2 * amx, -phi1 * amy, phi1 * amx,
+                     -phi2 * c, phi2 * s, -phi2 * s, -phi2 * c,
+                     -phi1 * c, phi1 * s, -phi1 * s, -phi1 * c)
         return F
 
     def Q(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:

@@ -147,14 +147,22 @@ class Belief:
         object.__setattr__(self, "P", P)
 
     @classmethod
-    def _trusted(cls, t_ns: int, x: NDArray[np.float64], P: NDArray[np.float64]) -> Belief:
+    def _trusted(cls, t_ns: int, x: NDArray[np.float64], P: NDArray[np.float64],
+                 copy: bool = True) -> Belief:
         """A belief from arrays the caller has already checked (finite, wrapped, ``P`` exactly
         symmetric and positive definite): estimators use it on their hot path. The arrays are
-        copied and frozen like in the validating constructor."""
+        copied and frozen like in the validating constructor; with ``copy=False`` they must be
+        read-only float64 arrays that nobody writes into (they are then shared)."""
         b = object.__new__(cls)
-        xc, Pc = np.array(x, dtype=np.float64), np.array(P, dtype=np.float64)
-        xc.setflags(write=False)
-        Pc.setflags(write=False)
+        if copy:
+            xc, Pc = np.array(x, dtype=np.float64), np.array(P, dtype=np.float64)
+            xc.setflags(write=False)
+            Pc.setflags(write=False)
+        else:
+            if x.flags.writeable or P.flags.writeable or x.dtype != np.float64 or (
+                    P.dtype != np.float64):
+                raise BeliefError("Belief._trusted(copy=False) needs read-only float64 arrays")
+            xc, Pc = x, P
         object.__setattr__(b, "t_ns", int(t_ns))
         object.__setattr__(b, "x", xc)
         object.__setattr__(b, "P", Pc)
