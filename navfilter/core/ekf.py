@@ -142,6 +142,7 @@ class EkfEstimator:
         self._q_dt = math.nan
         self._q = np.zeros((DIM, DIM))
         self._q_min_eig = 0.0
+        self._eig_dt, self._eig_val = math.inf, 0.0
         self._set(belief)
 
     # State -------------------------------------------------------------------------------
@@ -199,7 +200,16 @@ class EkfEstimator:
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
         if dt != self._q_dt or self.motion.Q_DEPENDS_ON_STATE:
             self._q, self._q_dt = self.motion.Q(x0, u, dt), dt
-            self._q_min_eig = _min_eig(self._q)
+            # λ_min(Q) decides whether the predict needs a Cholesky test (_accept_step). For a Q
+            # monotone in Δt the value at the shortest step seen bounds every longer step: the
+            # IMU's jittered Δt then costs one eigen-decomposition per new shortest step.
+            if (getattr(self.motion, "Q_MONOTONE_IN_DT", False)
+                    and not self.motion.Q_DEPENDS_ON_STATE):
+                if not dt >= self._eig_dt:
+                    self._eig_dt, self._eig_val = dt, _min_eig(self._q)
+                self._q_min_eig = self._eig_val
+            else:
+                self._q_min_eig = _min_eig(self._q)
         kf.Q = self._q
         kf.dt_s = dt
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard

@@ -184,6 +184,10 @@ class ImuDrivenPlanar:
     Q_DEPENDS_ON_STATE: ClassVar[bool] = False
     """``Q`` depends on ``Δt`` only (not on ``x`` or ``u``): estimators may reuse it."""
 
+    Q_MONOTONE_IN_DT: ClassVar[bool] = True
+    """``Q(Δt₂) − Q(Δt₁)`` is positive semi-definite for ``Δt₂ ≥ Δt₁`` (white noise integrated
+    over the step), so a bound on ``λ_min(Q)`` at one step holds for every longer one."""
+
     def __init__(self, noise: ImuMotionNoise | None = None) -> None:
         self.noise = noise if noise is not None else ImuMotionNoise()
 

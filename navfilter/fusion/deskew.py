@@ -32,6 +32,7 @@ a good one, provided its velocity and yaw rate are right.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -176,13 +177,14 @@ class PoseTrack:
         self._t.append(int(t_ns))
         self._p.append(p)
 
+    # bisect on the (sorted) list: converting it to an array per call cost 50 µs per event.
     def truncate_after(self, t_ns: int) -> None:
-        i = int(np.searchsorted(np.asarray(self._t, dtype=np.int64), t_ns, side="right"))
+        i = bisect.bisect_right(self._t, t_ns)
         del self._t[i:], self._p[i:]
 
     def drop_before(self, t_ns: int) -> None:
         """Drop poses before ``t_ns``, keeping the last one before it (for interpolation)."""
-        i = int(np.searchsorted(np.asarray(self._t, dtype=np.int64), t_ns, side="right")) - 1
+        i = bisect.bisect_right(self._t, t_ns) - 1
         if i > 0:
             del self._t[:i], self._p[:i]
 

@@ -480,6 +480,9 @@ class NavigationPipeline:
         self._echo_window: collections.deque[tuple[int, bool]] = collections.deque()
         self._ranges_cache: dict[tuple[int, int], NDArray[np.float64]] = {}
         self._pings: list[Ping] = []
+        self._ping_steps: list[int] = []  # head travel from the previous ping (grad)
+        self._ping_travel = 0  # sum of _ping_steps[1:]
+        self._last_plausible_ns: int | None = None
         self._good_ns: int | None = None
         self._bad_since_ns: int | None = None
         self._lost = False
@@ -704,6 +707,9 @@ class NavigationPipeline:
         return self._gyro_bias.bias_rad_s if self._gyro_bias is not None else 0.0
 
     def _implausible_position(self, b: Belief) -> bool:
+        """Position σ above ``lost_sigma_m`` or the estimate > ``lost_outside_m`` outside the
+        pool (checked every 0.5 s: a lost filter takes seconds to get there)."""
+        self._last_plausible_ns = b.t_ns
         c = self.config
         if max(b.std(State.X), b.std(State.Y)) > c.lost_sigma_m:
             return True
@@ -831,19 +837,24 @@ class NavigationPipeline:
         if self._pings and (p.sample_period_ticks != self._pings[-1].sample_period_ticks
                             or p.n_samples != self._pings[-1].n_samples):
             self._pings = []  # a fix window never mixes settings
+            self._ping_steps = []
+            self._ping_travel = 0
         if p.n_samples:
+            step = 0
+            if self._pings:
+                d = (p.angle_grad - self._pings[-1].angle_grad) % GRAD_PER_TURN
+                step = min(d, GRAD_PER_TURN - d)
             self._pings.append(p)
-        # Keep the last fix_window_grad of head travel.
-        travel = 0
-        i = len(self._pings) - 1
-        while i > 0:
-            d = (self._pings[i].angle_grad - self._pings[i - 1].angle_grad) % GRAD_PER_TURN
-            travel += min(d, GRAD_PER_TURN - d)
-            if travel > self.config.fix_window_grad:
-                break
-            i -= 1
-        if i > 0:
-            del self._pings[:i]
+            self._ping_steps.append(step)
+            self._ping_travel += step
+        # Keep the longest run of recent pings whose head travel is within fix_window_grad
+        # (the travel is kept as a running sum: a walk over the window per ping cost more than
+        # the particle filter's echo update).
+        while len(self._pings) > 1 and self._ping_travel > self.config.fix_window_grad:
+            del self._pings[0]
+            del self._ping_steps[0]
+            self._ping_travel -= self._ping_steps[0]
+            self._ping_steps[0] = 0
         return sectors
 
     def _last_grad(self, pings: list[Ping], grad: int) -> list[Ping]:
@@ -1314,7 +1325,9 @@ class NavigationPipeline:
                 # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
                 # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
-        if not self.is_pf and self._fixed and not self._lost and self._implausible_position(b):
+        if (not self.is_pf and self._fixed and not self._lost
+                and (self._last_plausible_ns is None or t - self._last_plausible_ns >= NS // 2)
+                and self._implausible_position(b)):
             # A position σ of metres, or an estimate well outside the pool, is no fix however
             # well the (then very wide) gates still pass the echoes: re-initialise.
             self.counters.implausible_position += 1
