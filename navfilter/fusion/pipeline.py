@@ -461,13 +461,21 @@ class NavigationPipeline:
     def with_particle_filter(
         cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
         noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
-        tempering_k: float = 2.0, **pf_kw: Any,
+        tempering_k: float = 2.0, stage_roughening: float = 0.35, **pf_kw: Any,
     ) -> NavigationPipeline:
         """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
         likelihood field of the config's pool over ``range_m`` (``tempering_k``: neighbouring
-        echoes share their errors, so their log-likelihoods are tempered)."""
+        echoes share their errors, so their log-likelihoods are tempered).
+
+        ``stage_roughening`` 0.35 (the estimator's own default is 0.5): a 20-grad sector every
+        0.5 s runs several progressive stages, each roughening the velocity block by ``h`` of
+        its spread although one scan says nothing about the velocity; at 0.5 a still vehicle's
+        cloud held a velocity σ of 0.1–0.5 m/s and its along-pool error grew to 0.3–0.6 m
+        between end-wall sightings (measured on the kidnap scenario); at 0.25 a few runs lost
+        the cloud altogether."""
         field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k)
-        est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
+        est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field,
+                                stage_roughening=stage_roughening, **pf_kw)
         return cls(config, est)
 
     def _reset_state(self) -> None:
@@ -490,6 +498,7 @@ class NavigationPipeline:
         self._pings: collections.deque[Ping] = collections.deque()
         self._steps: collections.deque[int] = collections.deque()  # head travel between them
         self._travel = 0
+        self._last_plausible_ns: int | None = None
         self._good_ns: int | None = None
         self._bad_since_ns: int | None = None
         self._lost = False
@@ -714,6 +723,9 @@ class NavigationPipeline:
         return self._gyro_bias.bias_rad_s if self._gyro_bias is not None else 0.0
 
     def _implausible_position(self, b: Belief) -> bool:
+        """Position σ above ``lost_sigma_m`` or the estimate > ``lost_outside_m`` outside the
+        pool (checked every 0.5 s: a lost filter takes seconds to get there)."""
+        self._last_plausible_ns = b.t_ns
         c = self.config
         if max(b.std(State.X), b.std(State.Y)) > c.lost_sigma_m:
             return True
@@ -1345,7 +1357,9 @@ class NavigationPipeline:
                 # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
                 # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
-        if not self.is_pf and self._fixed and not self._lost and self._implausible_position(b):
+        if (not self.is_pf and self._fixed and not self._lost
+                and (self._last_plausible_ns is None or t - self._last_plausible_ns >= NS // 2)
+                and self._implausible_position(b)):
             # A position σ of metres, or an estimate well outside the pool, is no fix however
             # well the (then very wide) gates still pass the echoes: re-initialise.
             self.counters.implausible_position += 1
