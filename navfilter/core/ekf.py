@@ -140,6 +140,7 @@ class EkfEstimator:
         self._kf.motion = motion
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._q_dt = math.nan
+        self._q_gap = math.nan
         self._q = np.zeros((DIM, DIM))
         self._q_min_eig = 0.0
         self._eig_dt, self._eig_val = math.inf, 0.0
@@ -198,8 +199,8 @@ class EkfEstimator:
         x0, P0 = kf.x, kf.P
         kf.F = self.motion.F(x0, u, dt)
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
-        if dt != self._q_dt or self.motion.Q_DEPENDS_ON_STATE:
-            self._q, self._q_dt = self.motion.Q(x0, u, dt), dt
+        if dt != self._q_dt or u.unmeasured_s != self._q_gap or self.motion.Q_DEPENDS_ON_STATE:
+            self._q, self._q_dt, self._q_gap = self.motion.Q(x0, u, dt), dt, u.unmeasured_s
             # λ_min(Q) decides whether the predict needs a Cholesky test (_accept_step). For a Q
             # monotone in Δt the value at the shortest step seen bounds every longer step: the
             # IMU's jittered Δt then costs one eigen-decomposition per new shortest step.

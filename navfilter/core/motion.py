@@ -86,11 +86,15 @@ class MotionInput:
         Heading rate ψ̇ (rad/s, clockwise seen from above positive).
     vz_mps
         Vertical speed (m/s, down positive); 0 when unknown (depth then is a random walk).
+    unmeasured_s
+        Seconds of the step during which no input was measured (an IMU gap: the input is then
+        zero and ``Q`` grows by the vehicle's unmeasured acceleration and turn rate).
     """
 
     accel_body_mps2: NDArray[np.float64]
     yaw_rate_rad_s: float
     vz_mps: float = 0.0
+    unmeasured_s: float = 0.0
 
     def __post_init__(self) -> None:
         a = np.array(self.accel_body_mps2, dtype=np.float64).reshape(-1)
@@ -98,6 +102,7 @@ class MotionInput:
         object.__setattr__(self, "accel_body_mps2", a)
         object.__setattr__(self, "yaw_rate_rad_s", float(self.yaw_rate_rad_s))
         object.__setattr__(self, "vz_mps", float(self.vz_mps))
+        object.__setattr__(self, "unmeasured_s", max(0.0, float(self.unmeasured_s)))
 
     @property
     def finite(self) -> bool:
@@ -135,6 +140,11 @@ class ImuMotionNoise:
     velocity_walk_mps_sqrt_s
         Extra velocity random walk (m/s per √s) for unmodelled accelerations: the damping's own
         model error ``c·v``, attitude errors leaking gravity, the input held over a step.
+    unmeasured_accel_sigma_mps2, unmeasured_yaw_rate_sigma_rad_s
+        What the vehicle may do while the IMU is silent (``MotionInput.unmeasured_s``): σ of its
+        acceleration (m/s², a BlueROV2 reaches about 0.3) and of its turn rate (rad/s), each as a
+        white noise of density σ²·(1 s) over the unmeasured time. Without them a filter cut off
+        from its IMU keeps the confidence the IMU gave it while the vehicle moves on.
     """
 
     accel_sigma_mps2: float = 0.03
@@ -145,11 +155,14 @@ class ImuMotionNoise:
     damping_per_s: float = 0.1
     sample_period_s: float = 0.02
     velocity_walk_mps_sqrt_s: float = 0.01
+    unmeasured_accel_sigma_mps2: float = 0.2
+    unmeasured_yaw_rate_sigma_rad_s: float = math.radians(10.0)
 
     def __post_init__(self) -> None:
         for name in (
             "accel_sigma_mps2", "gyro_sigma_rad_s", "accel_bias_walk", "heading_offset_walk",
             "depth_walk", "damping_per_s", "velocity_walk_mps_sqrt_s",
+            "unmeasured_accel_sigma_mps2", "unmeasured_yaw_rate_sigma_rad_s",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -271,12 +284,17 @@ class ImuDrivenPlanar:
         n = self.noise
         dt = max(float(dt_s), 0.0)
         qa = n.accel_sigma_mps2**2 * n.sample_period_s + n.velocity_walk_mps_sqrt_s**2
+        qr = n.gyro_sigma_rad_s**2 * n.sample_period_s
+        gap = min(u.unmeasured_s, dt)
+        if gap > 0.0:  # spread over the step: density × (unmeasured fraction of the step)
+            qa += n.unmeasured_accel_sigma_mps2**2 * gap / dt
+            qr += n.unmeasured_yaw_rate_sigma_rad_s**2 * gap / dt
         Q = np.zeros((DIM, DIM))
         for p, v in ((_X, _VX), (_Y, _VY)):
             Q[p, p] = qa * dt**3 / 3.0
             Q[p, v] = Q[v, p] = qa * dt**2 / 2.0
             Q[v, v] = qa * dt
-        Q[_YAW, _YAW] = n.gyro_sigma_rad_s**2 * n.sample_period_s * dt
+        Q[_YAW, _YAW] = qr * dt
         Q[_HDG, _HDG] = n.heading_offset_walk**2 * dt
         Q[_BAX, _BAX] = Q[_BAY, _BAY] = n.accel_bias_walk**2 * dt
         Q[_Z, _Z] = n.depth_walk**2 * dt

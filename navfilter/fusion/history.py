@@ -101,6 +101,7 @@ class InputAccumulator:
         self._acc = np.zeros(2)
         self._rate = 0.0
         self._vz = 0.0
+        self._unmeasured = 0.0
         self.max_hold_ns = max_hold_ns
 
     @property
@@ -115,18 +116,20 @@ class InputAccumulator:
         """Forget the integral (not the held input) and start again at ``t_ns``."""
         self._t = self._start = t_ns
         self._acc = np.zeros(2)
-        self._rate = self._vz = 0.0
+        self._rate = self._vz = self._unmeasured = 0.0
 
     def advance(self, t_ns: int) -> None:
         if t_ns <= self._t:
             return
+        end = self._t
         if self._u is not None:
-            end = min(t_ns, self._u_t + self.max_hold_ns)
+            end = min(t_ns, max(self._t, self._u_t + self.max_hold_ns))
             if end > self._t:
                 w = (end - self._t) * 1e-9
                 self._acc = self._acc + w * self._u.accel_body_mps2
                 self._rate += w * self._u.yaw_rate_rad_s
                 self._vz += w * self._u.vz_mps
+        self._unmeasured += (t_ns - end) * 1e-9  # no input, or a stale one
         self._t = t_ns
 
     def hold(self, u: MotionInput, t_ns: int) -> None:
@@ -145,7 +148,7 @@ class InputAccumulator:
         ):
             u = self._u  # constant over the whole interval: exactly the held input
         else:
-            u = MotionInput(self._acc / span, self._rate / span, self._vz / span)
+            u = MotionInput(self._acc / span, self._rate / span, self._vz / span, self._unmeasured)
         self.restart(t_ns)
         return u
 
