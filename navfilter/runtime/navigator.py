@@ -81,12 +81,12 @@ class SendSchedule:
 
 def build_pipeline(cfg: RunConfig) -> NavigationPipeline:
     """The fusion pipeline the config asks for (EKF, or PF with ``filter.particles``)."""
-    pc = cfg.pipeline_config()
+    pc, noise = cfg.pipeline_config(), cfg.motion_noise()
     if cfg.filter.type == "pf":
         return NavigationPipeline.with_particle_filter(
-            pc, cfg.filter.particles, np.random.default_rng(cfg.filter.seed),
+            pc, cfg.filter.particles, np.random.default_rng(cfg.filter.seed), noise,
             range_m=cfg.sonar.range_m)
-    return NavigationPipeline.with_ekf(pc)
+    return NavigationPipeline.with_ekf(pc, noise)
 
 
 @dataclass(frozen=True)

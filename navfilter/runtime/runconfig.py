@@ -23,12 +23,13 @@ from typing import Any
 
 import tomli_w
 
+from navfilter.core.motion import ImuMotionNoise
 from navfilter.fusion.pipeline import PipelineConfig
 from navfilter.runtime.config import ConfigError, pool_map_from, read_toml, sonar_mount_from
 from sonar.geometry import SonarMount
 from sonar.poolmap import PoolMap
 
-__all__ = ["ConfigError", "RunConfig", "load_run_config", "parse_run_config", "parse_set"]
+__all__ = ["FILTER_KEYS", "ConfigError", "RunConfig", "load_run_config", "parse_run_config", "parse_set"]
 
 DEFAULT_STREAMS_HZ = {"ATTITUDE": 50.0, "SCALED_IMU2": 50.0, "SCALED_PRESSURE2": 10.0}
 
@@ -60,6 +61,12 @@ _PIPELINE_FIELDS = {
     if isinstance(f.default, bool | int | float | str)
 }
 """PipelineConfig fields a ``[filter]`` key may override (plain values only)."""
+_MOTION_FIELDS = {f.name: f for f in dataclasses.fields(ImuMotionNoise)}
+"""The motion model's noise (ImuMotionNoise), also ``[filter]`` keys."""
+FILTER_KEYS: dict[str, Any] = {**DEFAULTS["filter"],
+                               **{n: f.default for n, f in _PIPELINE_FIELDS.items()},
+                               **{n: f.default for n, f in _MOTION_FIELDS.items()}}
+"""Every ``[filter]`` key and its default (what ``--set filter.KEY=...`` and tuning may use)."""
 
 
 @dataclass(frozen=True)
@@ -167,11 +174,19 @@ class RunConfig:
             # lawnmower, 3 seeds: RMSE 0.27/0.18/8.1 → 0.29/0.18/8.1 m; live process 15.7 → 8.6 % of
             # a core).
             kw["predict_period_s"] = 0.1
-        kw.update(f.overrides)
+        kw.update({k: v for k, v in f.overrides.items() if k in _PIPELINE_FIELDS})
         try:
             if f.type == "pf":
                 return PipelineConfig.for_particle_filter(self.pool, **kw)
             return PipelineConfig(self.pool, **kw)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"[filter]: {e}") from None
+
+    def motion_noise(self) -> ImuMotionNoise:
+        """The motion model's noise: its defaults and the ``[filter]`` keys that name its fields."""
+        kw = {k: v for k, v in self.filter.overrides.items() if k in _MOTION_FIELDS}
+        try:
+            return ImuMotionNoise(**kw)
         except (TypeError, ValueError) as e:
             raise ConfigError(f"[filter]: {e}") from None
 
@@ -222,7 +237,7 @@ def parse_run_config(table: Mapping[str, Mapping[str, Any]]) -> RunConfig:
     eff: dict[str, dict[str, Any]] = {}
     for s, defaults in DEFAULTS.items():
         given = dict(table.get(s, {}))
-        allowed = set(defaults) | (set(_PIPELINE_FIELDS) if s == "filter" else set())
+        allowed = set(FILTER_KEYS) if s == "filter" else set(defaults)
         unknown = sorted(set(given) - allowed)
         if unknown:
             raise ConfigError(f"unknown key {s}.{unknown[0]}")
@@ -306,7 +321,7 @@ def parse_run_config(table: Mapping[str, Mapping[str, Any]]) -> RunConfig:
     for k, v in fi.items():
         if k in DEFAULTS["filter"]:
             continue
-        default = _PIPELINE_FIELDS[k].default
+        default = FILTER_KEYS[k]
         if isinstance(default, bool):
             ok = isinstance(v, bool)
         elif isinstance(default, int | float):
@@ -350,6 +365,7 @@ def parse_run_config(table: Mapping[str, Mapping[str, Any]]) -> RunConfig:
     )
     cfg = RunConfig(pool, heading, sonar, mavlink, initial, filt, output, record, eff)
     cfg.pipeline_config()  # the overrides must make a valid pipeline: fail now, not at run time
+    cfg.motion_noise()
     return cfg
 
 

@@ -89,10 +89,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from navfilter.fusion.pipeline import PipelineConfig, StepOutput
+from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.logfile import LogError, LogFile
 from navfilter.runtime.replay import Accuracy, ReplayError, config_of, replay
-from navfilter.runtime.runconfig import DEFAULTS, ConfigError, RunConfig
+from navfilter.runtime.runconfig import DEFAULTS, FILTER_KEYS, ConfigError, RunConfig
 
 __all__ = [
     "BUILTIN_SPACES", "LogScore", "Objective", "Param", "TrialRow", "TuneError", "TuneResult",
@@ -178,6 +178,11 @@ BUILTIN_SPACES: dict[str, tuple[Param, ...]] = {
         _f("fix_sigma_rad", math.radians(0.5), math.radians(10.0)),
         _f("max_incidence_rad", math.radians(30.0), math.radians(80.0), log=False),
         _f("lost_nis_per_dof", 2.0, 30.0),
+        # Process noise (ImuMotionNoise, also [filter] keys).
+        _f("accel_sigma_mps2", 0.005, 0.3),
+        _f("velocity_walk_mps_sqrt_s", 0.001, 0.1),
+        _f("gyro_sigma_rad_s", math.radians(0.01), math.radians(1.0)),
+        _f("damping_per_s", 0.01, 1.0),
     ),
     # Particle-filter defaults (PipelineConfig.for_particle_filter, runconfig): 5000 particles,
     # 0.05 m/s, 0.3 m, 0.3, 20 grad, 0.5°, 0.997.
@@ -189,6 +194,8 @@ BUILTIN_SPACES: dict[str, tuple[Param, ...]] = {
         Param("sector_grad", "int", 10, 50),
         _f("compass_sigma_rad", math.radians(0.05), math.radians(5.0)),
         _f("gate_probability", 0.95, 0.9999, log=False),
+        _f("accel_sigma_mps2", 0.005, 0.3),
+        _f("velocity_walk_mps_sqrt_s", 0.001, 0.1),
     ),
 }
 """Built-in search spaces by filter type (module docstring)."""
@@ -198,13 +205,9 @@ _NOT_TUNABLE = {"type": "choose the filter with --set filter.type=pf",
 
 
 def filter_keys() -> dict[str, Any]:
-    """Every ``[filter]`` key and its default: the section's own keys and the plain
-    PipelineConfig fields (the same rule as runconfig)."""
-    keys: dict[str, Any] = dict(DEFAULTS["filter"])
-    for f in dataclasses.fields(PipelineConfig):
-        if isinstance(f.default, bool | int | float | str):
-            keys[f.name] = f.default
-    return keys
+    """Every ``[filter]`` key and its default (runconfig's rule: the section's own keys, the plain
+    PipelineConfig fields and the motion noise)."""
+    return dict(FILTER_KEYS)
 
 
 def load_space(spec: str | Path) -> tuple[Param, ...]:
@@ -637,7 +640,8 @@ def current_value(cfg: RunConfig, name: str) -> Any:
     """The value of ``[filter]`` key ``name`` in ``cfg`` (defaults filled in)."""
     if name in DEFAULTS["filter"]:
         return getattr(cfg.filter, name)
-    return getattr(cfg.pipeline_config(), name)
+    pc = cfg.pipeline_config()
+    return getattr(pc, name) if hasattr(pc, name) else getattr(cfg.motion_noise(), name)
 
 
 def _baseline(client: Any, logs: Sequence[str], fixed: Mapping[tuple[str, str], Any],
