@@ -80,16 +80,16 @@ def assert_sane(res: RunResult) -> None:
 
 @pytest.mark.parametrize("kind", ["ekf", "pf"])
 def test_static_accuracy_same_bounds(kind: str) -> None:
-    """30 s at the paper's pose (21, 3): fixed within 6 s, then from 15 s on RMSE < 0.25 m,
-    max < 0.6 m, yaw RMSE < 1.5° over the fixed outputs, fixed at least 40 % of that time
-    (the runs reach 0.05–0.15 m and 0.1–0.7°; the particle filter withholds its fix while its
-    cloud is spread along the pool, about half the time here)."""
+    """30 s at the paper's pose (21, 3): fixed within 6 s, then from 15 s on RMSE < 0.2 m,
+    max < 0.45 m, yaw RMSE < 0.5° over the fixed outputs, fixed at least 40 % of that time
+    (measured: EKF 0.128 m / 0.266 m / 0.11°, PF 0.112 m / 0.185 m / 0.13°, fixed 100 % and
+    91 %; the particle filter withholds its fix while its cloud is spread along the pool)."""
     run = static_run()
     res = make(kind, run).run(run.events)
     assert_sane(res)
     assert res.first_fix_t_ns is not None and res.first_fix_t_ns < 6 * NS
     rmse, worst, yaw = accuracy(run, res, 15.0)
-    assert rmse < 0.25 and worst < 0.6 and yaw < 1.5, (kind, rmse, worst, yaw)
+    assert rmse < 0.2 and worst < 0.45 and yaw < 0.5, (kind, rmse, worst, yaw)
     late = res.t_ns >= 15 * NS
     assert res.fixed[late].mean() > 0.4
     assert res.counters["resets"] == 0 and res.counters["invalid_belief"] == 0
@@ -97,18 +97,18 @@ def test_static_accuracy_same_bounds(kind: str) -> None:
 
 @pytest.mark.parametrize("kind", ["ekf", "pf"])
 def test_lawnmower_accuracy_same_bounds(kind: str) -> None:
-    """50 s of the lawnmower at 0.3 m/s (starting from rest), seed 1: from 30 s on RMSE < 0.5 m,
-    max < 1.5 m, yaw RMSE < 2°; no reset (both reach about 0.1 m here).
+    """50 s of the lawnmower at 0.3 m/s (starting from rest), seed 1: from 30 s on RMSE < 0.2 m,
+    max < 0.4 m, yaw RMSE < 0.5°; no reset (measured: EKF 0.091 m / 0.202 m / 0.10°, PF
+    0.061 m / 0.138 m / 0.08°).
 
-    Not every seed is this good, and that is measured, not hidden: on seed 0 the particle filter
-    loses itself (two global re-initialisations) and the sector-wall EKF is still converging
-    (0.35 m); on this seed the echo EKF diverges along the pool (4 m). bench/navigation.py
-    counts such runs over 20 seeds per scenario."""
+    Not every seed is this good, and that is measured, not hidden: bench/navigation.py counts
+    the runs over 20 seeds per scenario (the per-ping echo EKF is not in this test: it still
+    loses the along-pool position on some seeds)."""
     run = simulate_run("lawnmower", 1, duration_s=50.0)
     res = make(kind, run).run(run.events)
     assert_sane(res)
     rmse, worst, yaw = accuracy(run, res, 30.0)
-    assert rmse < 0.5 and worst < 1.5 and yaw < 2.0, (kind, rmse, worst, yaw)
+    assert rmse < 0.2 and worst < 0.4 and yaw < 0.5, (kind, rmse, worst, yaw)
     assert res.counters["resets"] == 0
 
 
@@ -133,7 +133,8 @@ def test_unmapped_wall_and_multipath_ghosts_are_rejected(kind: str) -> None:
     res = make(kind, run, pool=POOL_25X7).run(run.events)
     assert_sane(res)
     rmse, worst, yaw = accuracy(run, res, 15.0)
-    assert rmse < 0.25 and worst < 0.6 and yaw < 1.5, (kind, rmse, worst, yaw)
+    # Measured: EKF 0.162 m / 0.364 m / 0.15°, echo EKF 0.113 m / 0.352 m / 0.23°.
+    assert rmse < 0.2 and worst < 0.45 and yaw < 0.5, (kind, rmse, worst, yaw)
     c = res.counters
     assert c["features_rejected"] + c["updates_rejected"] > 0
     assert all(r.accepted for r in res.reports if r.landmark_id == "compass")
