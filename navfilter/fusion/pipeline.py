@@ -453,21 +453,13 @@ class NavigationPipeline:
     def with_particle_filter(
         cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
         noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
-        tempering_k: float = 2.0, stage_roughening: float = 0.35, **pf_kw: Any,
+        tempering_k: float = 2.0, **pf_kw: Any,
     ) -> NavigationPipeline:
         """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
         likelihood field of the config's pool over ``range_m`` (``tempering_k``: neighbouring
-        echoes share their errors, so their log-likelihoods are tempered).
-
-        ``stage_roughening`` 0.35 (the estimator's own default is 0.5): a 20-grad sector every
-        0.5 s runs several progressive stages, each roughening the velocity block by ``h`` of
-        its spread although one scan says nothing about the velocity; at 0.5 a still vehicle's
-        cloud held a velocity σ of 0.1–0.5 m/s and its along-pool error grew to 0.3–0.6 m
-        between end-wall sightings (measured on the kidnap scenario); at 0.25 a few runs lost
-        the cloud altogether."""
+        echoes share their errors, so their log-likelihoods are tempered)."""
         field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k)
-        est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field,
-                                stage_roughening=stage_roughening, **pf_kw)
+        est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
         return cls(config, est)
 
     def _reset_state(self) -> None:
