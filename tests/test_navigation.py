@@ -82,8 +82,8 @@ def assert_sane(res: RunResult) -> None:
 def test_static_accuracy_same_bounds(kind: str) -> None:
     """30 s at the paper's pose (21, 3): fixed within 6 s, then from 15 s on RMSE < 0.2 m,
     max < 0.45 m, yaw RMSE < 0.5° over the fixed outputs, fixed at least 40 % of that time
-    (measured: EKF 0.128 m / 0.266 m / 0.11°, PF 0.112 m / 0.185 m / 0.13°, fixed 100 % and
-    91 %; the particle filter withholds its fix while its cloud is spread along the pool)."""
+    (measured: EKF 0.128 m / 0.266 m / 0.11°, PF 0.116 m / 0.239 m / 0.12°, fixed 100 % and
+    56 %; the particle filter withholds its fix while its cloud is spread along the pool)."""
     run = static_run()
     res = make(kind, run).run(run.events)
     assert_sane(res)
@@ -99,7 +99,7 @@ def test_static_accuracy_same_bounds(kind: str) -> None:
 def test_lawnmower_accuracy_same_bounds(kind: str) -> None:
     """50 s of the lawnmower at 0.3 m/s (starting from rest), seed 1: from 30 s on RMSE < 0.2 m,
     max < 0.4 m, yaw RMSE < 0.5°; no reset (measured: EKF 0.091 m / 0.202 m / 0.10°, PF
-    0.061 m / 0.138 m / 0.08°).
+    0.052 m / 0.138 m / 0.11°).
 
     Not every seed is this good, and that is measured, not hidden: bench/navigation.py counts
     the runs over 20 seeds per scenario (the per-ping echo EKF is not in this test: it still
