@@ -81,6 +81,17 @@ def motion_noise() -> ImuMotionNoise:
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
 
 
+def pf_motion_noise() -> ImuMotionNoise:
+    """The particle filter's motion noise: :func:`motion_noise` with the heading noise kept at
+    1 °/s. The process noise is also the cloud's only yaw diversity between scans; at 0.3 °/s the
+    yaw of a still vehicle's cloud collapsed and 2 of 20 static runs were lost (steady RMSE 0.8 and
+    18 m; at 1 °/s 0.06 and 0.12 m), and one rotated-map run reset."""
+    n = motion_noise()
+    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=n.accel_bias_walk,
+                          velocity_walk_mps_sqrt_s=n.velocity_walk_mps_sqrt_s,
+                          damping_per_s=n.damping_per_s)
+
+
 def ekf_pipeline(run: SimulatedRun, sonar: str = "walls") -> NavigationPipeline:
     sc = run.scenario
     cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad,
@@ -97,7 +108,7 @@ def pf_pipeline(run: SimulatedRun, n_particles: int = 5000) -> NavigationPipelin
     cfg = PipelineConfig.for_particle_filter(sc.pool, mount=sc.mount,
                                              map_heading_rad=sc.map_heading_rad)
     return NavigationPipeline.with_particle_filter(
-        cfg, n_particles, np.random.default_rng(run.seed), motion_noise(),
+        cfg, n_particles, np.random.default_rng(run.seed), pf_motion_noise(),
         range_m=sc.sonar.range_m)
 
 
@@ -284,7 +295,7 @@ def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tup
     x = np.zeros(DIM)
     x[[State.X, State.Y]] = [12.0, 3.5]
     P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
-    pf = ParticleEstimator(ImuDrivenPlanar(motion_noise()), n_particles,
+    pf = ParticleEstimator(ImuDrivenPlanar(pf_motion_noise()), n_particles,
                            np.random.default_rng(1), fld, belief=Belief(0, x, P))
     b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
     r, _, _ = pool.raycast(x[:2], b, 15.0)
