@@ -36,6 +36,8 @@ from navfilter.runtime.navigator import Navigator
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig, load_run_config, parse_run_config
 
+__all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth", "replay"]
+
 RAW_TOPICS = {"/raw/sonar": "sonar", "/raw/mavlink": "mavlink"}
 TRUTH_TOPIC = "/truth/pose"
 ESTIMATE_TOPIC = "/filter/estimate"
@@ -309,5 +311,3 @@ def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool) -> 
         bar.close()
     return t0, t1, n
 
-
-__all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth", "replay"]
