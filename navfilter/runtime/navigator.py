@@ -102,7 +102,8 @@ class Navigator:
     """Chunks → events → pipeline; the latest valid estimate as autopilot messages.
 
     ``on_event(event)`` and ``on_output(output)`` are called for every decoded event and pipeline
-    output (the recorder hooks in there).
+    output, ``on_features(t_ns, extraction, pose)`` for every sonar sector's features (body frame;
+    the map pose of the latest fixed estimate, or None): the recorder hooks in there.
     """
 
     def __init__(self, cfg: RunConfig, *,
