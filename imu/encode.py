@@ -320,18 +320,18 @@ def odometry(
     """
     if (usec is None) == (time_usec is None):
         raise ImuDataError(f"give exactly one of usec and time_usec, got {usec!r} and {time_usec!r}")
-    u = _uint("usec", usec if usec is not None else time_usec, _U64_MAX)  # type: ignore[arg-type]
     c = _psd("cov", cov, 5)
-    x, y, z = _finite("x_m", x_m), _finite("y_m", y_m), _finite("z_m", z_m)
-    yaw = _finite("yaw_rad", yaw_rad)
+    # The pose part (checks, NED pose, pose covariance) is exactly the VPE's.
+    pose = vision_position_estimate(
+        usec=usec if usec is not None else time_usec, x_m=x_m, y_m=y_m, z_m=z_m,  # type: ignore[arg-type]
+        yaw_rad=yaw_rad, cov_xy_yaw=c[:3, :3], var_z_m2=var_z_m2, map_heading_rad=map_heading_rad,
+        roll_rad=roll_rad, pitch_rad=pitch_rad, reset_counter=reset_counter,
+        var_roll_pitch_rad2=var_roll_pitch_rad2)
     vx, vy, vz = _finite("vx_mps", vx_mps), _finite("vy_mps", vy_mps), _finite("vz_mps", vz_mps)
-    h = _finite("map_heading_rad", map_heading_rad)
-    roll, pitch = _finite("roll_rad", roll_rad), _finite("pitch_rad", pitch_rad)
-    rc = _uint("reset_counter", reset_counter, _U64_MAX) % 256
+    h = float(map_heading_rad)
+    roll, pitch, yaw_ned = pose["roll"], pose["pitch"], pose["yaw"]
     if isinstance(quality, bool) or not isinstance(quality, int | np.integer) or not -1 <= quality <= 100:
         raise ImuDataError(f"quality must be an integer in [-1, 100], got {quality!r}")
-    n, e, yaw_ned = ned_from_map(x, y, yaw, h)
-    c6 = _pose_covariance_6x6(c[:3, :3], var_z_m2, var_roll_pitch_rad2, h)
 
     j_h = _heading_jacobian(h)
     v_ned = j_h @ np.array([vx, vy, vz])
@@ -353,12 +353,12 @@ def odometry(
         v6[3, 3] = v6[4, 4] = v6[5, 5] = _variance("var_rates_rad2_s2", var_rates_rad2_s2)
     v6[:3, :3] = 0.5 * (v6[:3, :3] + v6[:3, :3].T)
     return {
-        "time_usec": u,
+        "time_usec": pose["usec"],
         "frame_id": MAV_FRAME_LOCAL_FRD,
         "child_frame_id": MAV_FRAME_BODY_FRD,
-        "x": n,
-        "y": e,
-        "z": z,
+        "x": pose["x"],
+        "y": pose["y"],
+        "z": pose["z"],
         "q": _quaternion_zyx(roll, pitch, yaw_ned),
         "vx": float(v_b[0]),
         "vy": float(v_b[1]),
@@ -366,9 +366,9 @@ def odometry(
         "rollspeed": rates[0],
         "pitchspeed": rates[1],
         "yawspeed": rates[2],
-        "pose_covariance": urt_from_matrix(c6),
+        "pose_covariance": pose["covariance"],
         "velocity_covariance": urt_from_matrix(v6),
-        "reset_counter": rc,
+        "reset_counter": pose["reset_counter"],
         "estimator_type": MAV_ESTIMATOR_TYPE_VIO,
         "quality": int(quality),
     }
