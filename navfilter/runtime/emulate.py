@@ -27,7 +27,7 @@ import numpy as np
 import tomli_w
 
 from imu.emulator import AutopilotEmulator
-from imu.encode import ned_from_map
+from imu.encode import matrix_from_urt, ned_from_map
 from navfilter.runtime.vehiclesim import VehicleScenario
 from sonar.emulator import Ping360Emulator
 
@@ -90,10 +90,7 @@ def _valid_covariance(cov: Any) -> bool:
     """21 finite floats whose 6×6 matrix (URT) is symmetric positive definite."""
     if cov is None or len(cov) != 21 or not all(math.isfinite(c) for c in cov):
         return False
-    m = np.zeros((6, 6))
-    m[np.triu_indices(6)] = cov
-    m = m + m.T - np.diag(np.diag(m))
-    return bool(np.all(np.linalg.eigvalsh(m) > 0))
+    return bool(np.all(np.linalg.eigvalsh(matrix_from_urt(cov)) > 0))
 
 
 FAULTS = ("unplug", "silence", "garbage-sonar", "garbage-mavlink")
