@@ -2,11 +2,10 @@
 
     .venv/bin/python bench/report_demo.py [LOG.mcap] [--out DIR] [--set SECTION.KEY=VALUE]...
 
-LOG defaults to the first bundled log in ``logs/`` that has a ground truth, else a 60 s simulated
-lawnmower run written to DIR. The log is replayed (no new log), the report written to DIR
-(default ``out/report-demo``), and the page loaded in headless Chromium: every ``<img>`` must
-decode (``naturalWidth > 0``) and the whole page is captured to ``DIR/report.png``. Prints the
-replay, report and render times; exits 1 on a broken image, 2 without Chromium.
+LOG defaults to the bundled demo ``logs/demo-lawnmower.mcap``. The log is replayed (no new
+log), the report written to DIR (default ``out/report-demo``), and the page loaded in headless
+Chromium: every ``<img>`` must decode (``naturalWidth > 0``) and the whole page is captured to
+``DIR/report.png``. Prints the replay, report and render times; exits 1 on a broken image, 2 without Chromium.
 """
 
 from __future__ import annotations
@@ -16,25 +15,15 @@ import sys
 import time
 from pathlib import Path
 
-from navfilter.runtime.logfile import LogError, LogFile
 from navfilter.runtime.replay import replay
 from navfilter.runtime.report import BrowserError, load_run_data, render, render_in_browser
 from navfilter.runtime.runconfig import parse_set
-from navfilter.runtime.simlog import write_sim_log
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def bundled_demo() -> Path | None:
-    """The first ``logs/*.mcap`` (sorted) with ``/truth/pose``."""
-    for p in sorted((REPO / "logs").glob("*.mcap")):
-        try:
-            with LogFile.open(p) as lf:
-                if "/truth/pose" in lf.topics:
-                    return p
-        except LogError:
-            continue
-    return None
+DEMO = REPO / "logs" / "demo-lawnmower.mcap"
+"""The bundled demo (the README's main job replays it)."""
 
 
 def main() -> int:
@@ -45,12 +34,7 @@ def main() -> int:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = Path(args.log) if args.log else bundled_demo()
-    if log is None:
-        log = out / "demo-lawnmower-60s.mcap"
-        t = time.perf_counter()
-        write_sim_log(log, "lawnmower", 0, duration_s=60)
-        print(f"no bundled demo with truth in logs/: simulated {log} in {time.perf_counter() - t:.1f} s")
+    log = Path(args.log) if args.log else DEMO
     overrides = {}
     for a in args.set:
         s, k, v = parse_set(a)

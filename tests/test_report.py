@@ -26,7 +26,7 @@ from PIL import Image
 
 from navfilter.runtime.cli import main
 from navfilter.runtime.ingest import SonarIngest
-from navfilter.runtime.logfile import LogError, LogFile
+from navfilter.runtime.logfile import LogFile
 from navfilter.runtime.replay import Accuracy, ReplayResult, replay
 from navfilter.runtime.report import (
     HTML_NAME,
@@ -230,23 +230,14 @@ def _chromium() -> str:
     return exe
 
 
-def _bundled_demo() -> Path | None:
-    """The first bundled log (``logs/*.mcap``) with a ground truth, as bench/report_demo.py picks."""
-    for p in sorted((REPO / "logs").glob("*.mcap")):
-        try:
-            with LogFile.open(p) as lf:
-                if "/truth/pose" in lf.topics:
-                    return p
-        except LogError:
-            continue
-    return None
+DEMO = REPO / "logs" / "demo-lawnmower.mcap"
+"""The bundled demo (the README's main job replays it)."""
 
 
-def test_chromium_renders_every_plot(sim: tuple[ReplayResult, ReportOutput], tmp_path: Path) -> None:
-    """The bundled demo's report (the simulated one until logs/ has a demo) in headless Chromium."""
+def test_chromium_renders_every_plot(tmp_path: Path) -> None:
+    """The bundled demo's report in headless Chromium."""
     exe = _chromium()
-    demo = _bundled_demo()
-    rep = sim[1] if demo is None else render(load_run_data(demo), tmp_path / "demo")
+    rep = render(load_run_data(DEMO), tmp_path / "demo")
     assert {"trajectory.png", "errors.png", "nees.png"} <= {p.file for p in rep.plots}
     shot = tmp_path / "report.png"
     states = render_in_browser(rep.page, shot, browser=exe)
