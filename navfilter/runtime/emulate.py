@@ -28,6 +28,7 @@ import tomli_w
 
 from imu.emulator import AutopilotEmulator
 from imu.encode import matrix_from_urt, ned_from_map
+from navfilter.fusion.metrics import error_stats
 from navfilter.runtime.vehiclesim import VehicleScenario
 from sonar.emulator import Ping360Emulator
 
@@ -70,16 +71,15 @@ def score_vpe(received: list[tuple[int, dict[str, Any]]], scenario: VehicleScena
                      "reset_counter": f.get("reset_counter", 0)})
     if not rows:
         return VpeScore(0, math.nan, math.nan, math.nan, math.nan, None, 0.0, math.inf, False, 0), rows
-    err = np.array([r["error_m"] for r in rows])
+    st = error_stats([(r["x"], r["y"]) for r in rows], [(r["truth_x"], r["truth_y"]) for r in rows],
+                     [r["yaw"] for r in rows], [r["truth_yaw"] for r in rows])
     t = np.array([r["t_s"] for r in rows])
     tail = (t_end_ns - t0_ns) / NS - t[-1]
     gaps = np.diff(np.concatenate([t, [t[-1] + tail]]))
     span = t[-1] - t[0]
     ok_cov = all(_valid_covariance(f.get("covariance")) for _, f in received)
     return VpeScore(
-        n=len(rows), rmse_m=float(np.sqrt(np.mean(err**2))), p95_m=float(np.percentile(err, 95)),
-        max_m=float(err.max()),
-        yaw_rmse_deg=float(np.sqrt(np.mean(np.array([r["yaw_error_deg"] for r in rows]) ** 2))),
+        n=len(rows), rmse_m=st.rmse_m, p95_m=st.p95_m, max_m=st.max_m, yaw_rmse_deg=st.yaw_rmse_deg,
         first_s=float(t[0]), rate_hz=float((len(rows) - 1) / span) if span > 0 else 0.0,
         max_gap_s=float(gaps.max()), valid_covariance=ok_cov,
         resets=len({r["reset_counter"] for r in rows}) - 1,

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from navfilter.core.measurement import UpdateReport
 from navfilter.core.state import DIM, State
+from navfilter.fusion.metrics import error_stats
 from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.live import RecordingHooks, run_metadata
 from navfilter.runtime.logfile import LogError, LogFile, LogReport
@@ -106,10 +107,9 @@ class Accuracy:
         if not np.any(sel):
             return Accuracy(0, math.nan, math.nan, math.nan, math.nan, frac)
         xy, yaw = truth.at(track.t_ns[sel])
-        err = np.hypot(*(track.x[sel][:, [State.X, State.Y]] - xy).T)
-        dyaw = np.degrees(np.angle(np.exp(1j * (track.x[sel][:, State.YAW] - yaw))))
-        return Accuracy(int(sel.sum()), float(np.sqrt(np.mean(err**2))), float(np.percentile(err, 95)),
-                        float(err.max()), float(np.sqrt(np.mean(dyaw**2))), frac)
+        x = track.x[sel]
+        st = error_stats(x[:, [State.X, State.Y]], xy, x[:, State.YAW], yaw)
+        return Accuracy(st.n, st.rmse_m, st.p95_m, st.max_m, st.yaw_rmse_deg, frac)
 
 
 @dataclass(frozen=True)
