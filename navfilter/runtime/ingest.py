@@ -14,7 +14,6 @@ anything else (a ground station's, our own echoes on a shared link) is counted a
 from __future__ import annotations
 
 from collections.abc import Collection
-from typing import Any
 
 from imu.decode import DecoderConfig, MavlinkDecoder, Sample
 from imu.link import MavlinkBytes
@@ -96,10 +95,6 @@ class MavlinkIngest:
             self.samples += 1
             out.append(s)
         return out
-
-    def messages(self, data: bytes) -> list[dict[str, Any]]:
-        """Parse without decoding (for tools that look at the raw stream)."""
-        return self.frames.feed(data)
 
     @property
     def counters(self) -> dict[str, int]:

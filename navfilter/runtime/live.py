@@ -30,7 +30,7 @@ from typing import Any
 from imu.decode import AttitudeSample
 from imu.link import LinkConfig, MavlinkLink
 from navfilter.fusion.pipeline import StepOutput
-from navfilter.runtime.navigator import Navigator, SendSchedule, Source
+from navfilter.runtime.navigator import Fed, Navigator, SendSchedule, Source
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig
 from sonar.device import DeviceConfig, Ping360Link, ScanSettings
@@ -150,9 +150,7 @@ class LiveRun:
             except queue.Empty:
                 self._maybe_send(self.clock(), after_ping=False)
                 continue
-            if self.recorder is not None:
-                self.recorder.raw(source, t_ns, data)
-            fed = self.nav.feed(source, t_ns, data)
+            fed = self._take(source, t_ns, data)
             now = self.clock()
             self._maybe_send(now, after_ping=bool(fed.pings))
             if self.recorder is not None:
@@ -160,6 +158,12 @@ class LiveRun:
             if now >= next_status:
                 next_status = now + round(STATUS_PERIOD_S * 1e9)
                 log.info("status: sent %d VPE, %s", self.sent, self.status_line())
+
+    def _take(self, source: Source, t_ns: int, data: bytes) -> Fed:
+        """Record a chunk as received, then feed it (the order replay repeats)."""
+        if self.recorder is not None:
+            self.recorder.raw(source, t_ns, data)
+        return self.nav.feed(source, t_ns, data)
 
     def _maybe_send(self, now: int, after_ping: bool) -> None:
         if not self.schedule.due(now, after_ping):
@@ -203,9 +207,7 @@ class LiveRun:
                 source, t_ns, data = self.queue.get_nowait()
             except queue.Empty:
                 break
-            if self.recorder is not None:
-                self.recorder.raw(source, t_ns, data)
-            self.nav.feed(source, t_ns, data)
+            self._take(source, t_ns, data)
         if self.recorder is not None:
             self.recorder.event(self.clock(), "counters", {"navigator": self.nav.counters,
                                                            "sonar_link": self.sonar.counters,
