@@ -199,12 +199,13 @@ def _parse_metadata(buf: Any, off: int, end: int) -> tuple[str, dict[str, str]]:
     return name, values
 
 
-def _chunk_layout(buf: Any, pos: int, size: int) -> tuple[int, int, int, int, bytes, int, int] | None:
+def _chunk_layout(buf: Any, pos: int, size: int, any_opcode: bool = False
+                  ) -> tuple[int, int, int, int, bytes, int, int] | None:
     """``(start, end, uncompressed size, crc, compression, data offset, data length)`` of the
     Chunk record at ``pos`` when its layout is exact (record length = sum of its fields, all
-    inside the file), else None."""
+    inside the file), else None. ``any_opcode``: whatever the opcode byte says."""
     head = pos + 9
-    if head + _CHUNK_HEAD.size > size or buf[pos] != _OP_CHUNK:
+    if head + _CHUNK_HEAD.size > size or (buf[pos] != _OP_CHUNK and not any_opcode):
         return None
     (length,) = _U64.unpack_from(buf, pos + 1)
     t0, t1, usize, crc, clen = _CHUNK_HEAD.unpack_from(buf, head)
@@ -221,6 +222,8 @@ def _chunk_layout(buf: Any, pos: int, size: int) -> tuple[int, int, int, int, by
         return None
     return t0, t1, usize, crc, compression, off, dlen
 
+
+_CHUNK_BAD_OPCODE = "a chunk with a damaged opcode"
 
 _local = threading.local()
 """One zstd decompressor per thread, made on first use: a new one per chunk costs as much as
@@ -385,7 +388,7 @@ class LogFile:
                 self._lose(pos, stop, f"damaged {_OP_NAMES.get(op, 'record')} at offset {pos} ({e}); "
                            f"{stop - pos} bytes skipped"
                            + ("" if nxt is None else " to the next readable record"))
-                self._damaged_chunks += op == _OP_CHUNK
+                self._damaged_chunks += op == _OP_CHUNK or str(e) == _CHUNK_BAD_OPCODE
                 if nxt is None:
                     return
                 pos = nxt
@@ -441,6 +444,10 @@ class LogFile:
         buf = self._buf
         body = pos + 9
         length = end - body
+        if op != _OP_CHUNK and _chunk_layout(buf, pos, self.size, any_opcode=True) is not None:
+            # The exact layout of a chunk under another opcode: a chunk whose opcode byte was
+            # hit (taken as, say, an attachment index, it would vanish without a word).
+            raise _Damaged(_CHUNK_BAD_OPCODE)
         if op == _OP_CHUNK:
             if _chunk_layout(buf, pos, self.size) is None:
                 raise _Damaged("chunk fields do not add up to the record length")
