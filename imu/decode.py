@@ -208,6 +208,11 @@ class _Reject(Exception):
 
 def _number(msg: Mapping[str, Any], name: str) -> float:
     """Field ``name`` as a finite float, or :class:`_Reject`."""
+    v = msg.get(name)
+    if type(v) is float or type(v) is int:  # what pymavlink gives: the common case first
+        if math.isfinite(v):
+            return float(v)
+        raise _Reject("nonfinite", f"field {name!r} is {v!r}")
     try:
         v = msg[name]
     except KeyError:

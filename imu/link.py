@@ -289,6 +289,7 @@ class MavlinkBytes:
     def __init__(self) -> None:
         self._mav = mavlink.MAVLink(None)
         self._map: dict[int, Any] = mavlink.mavlink_map
+        self._plain: dict[int, Any] = {}  # msg id → (name, struct, (field, position)…) or False
         self._buf = bytearray()
         self._in_junk = False
         self._c: dict[str, int] = dict.fromkeys(_PARSER_COUNTERS, 0)
@@ -334,11 +335,37 @@ class MavlinkBytes:
             return _BAD_HEADER, 0, version
         return (_READY if avail >= flen else _WAIT), flen, version
 
-    def _decode(self, i: int, flen: int) -> Any:
+    def _decode(self, i: int, flen: int, version: int) -> dict[str, Any] | None:
+        """The frame at ``buf[i:i+flen]`` as ``to_dict()`` (without the header fields), or None
+        when its CRC or payload is bad."""
+        buf = self._buf
+        msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
+        plain: Any = self._plain.get(msg_id)
+        if plain is None:
+            cls = self._map[msg_id]
+            # Numbers only (no arrays, no strings): the payload unpacks straight into the dict.
+            ok = sum(cls.lengths) == len(cls.lengths) and "char" not in cls.fieldtypes
+            plain = self._plain[msg_id] = (
+                (cls.msgname, cls.unpacker, tuple(zip(cls.fieldnames, cls.orders, strict=True)))
+                if ok else False)
+        if plain:
+            # pymavlink's own decode of such a message, without building the message object
+            # (3x the cost): same CRC, zero-padding of a truncated payload, struct and order.
+            if not self._crc_ok(i, flen, version):
+                return None
+            name, unpacker, fields = plain
+            hdr = 10 if version == 2 else 6
+            payload = bytes(buf[i + hdr : i + hdr + buf[i + 1]]).ljust(unpacker.size, b"\0")
+            t = unpacker.unpack(payload[: unpacker.size])
+            d: dict[str, Any] = {"mavpackettype": name}
+            for fname, k in fields:
+                d[fname] = t[k]
+            return d
         try:
-            return self._mav.decode(bytearray(self._buf[i : i + flen]))
+            m = self._mav.decode(bytearray(buf[i : i + flen]))
         except Exception:  # noqa: BLE001 - CRC, length or payload errors alike
             return None
+        return m.to_dict()
 
     def _crc_ok(self, i: int, flen: int, version: int) -> bool:
         """The frame's CRC (over header and payload plus the id's CRC_EXTRA), without decoding it."""
@@ -346,8 +373,7 @@ class MavlinkBytes:
         sig = 13 if version == 2 and buf[i + 2] & 0x01 else 0
         end = i + flen - sig - 2
         msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
-        crc = mavlink.x25crc(bytes(buf[i + 1 : end]))
-        crc.accumulate(bytes((self._map[msg_id].crc_extra,)))
+        crc = mavlink.x25crc(bytes(buf[i + 1 : end]) + bytes((self._map[msg_id].crc_extra,)))
         return bool(crc.crc == buf[end] | (buf[end + 1] << 8))
 
     def _overtaken(self, i: int) -> bool:
@@ -416,8 +442,7 @@ class MavlinkBytes:
                 msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
                 name = self._map[msg_id].msgname
             if decode is None or name in decode:
-                m = self._decode(i, flen)
-                d = None if m is None else m.to_dict()
+                d = self._decode(i, flen, version)
             else:
                 d = {"mavpackettype": name} if self._crc_ok(i, flen, version) else None
             if d is None:

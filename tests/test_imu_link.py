@@ -422,6 +422,30 @@ def test_feed_selected_frames_like_feed_and_decodes_only_what_is_asked() -> None
             assert y == {k: x[k] for k in keys}
 
 
+@pytest.mark.parametrize("version", [2, 1])
+def test_decoded_fields_are_pymavlinks_own(version: int) -> None:
+    # Number-only messages are unpacked without pymavlink's message objects: the dicts must be
+    # exactly its to_dict(), zero-truncated MAVLink 2 payloads (trailing zeros) included;
+    # messages with arrays or strings go through pymavlink itself.
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    msgs = [mav.attitude_encode(7, -0.1, 0.2, -3.1, 0.0, 0.0, 0.0),
+            mav.scaled_imu2_encode(9, -12, 3, -1000, 0, 0, 0, 0, 0, 0, 0),
+            mav.raw_imu_encode(2**40, 1, -2, 3, 4, -5, 6, 7, 8, 9, 0, 0),
+            mav.scaled_pressure2_encode(123, 1113.5, 0.0, 2150, 0),
+            mav.vfr_hud_encode(0.5, 0.4, 270, 50, -1.25, 0.1),
+            mav.ahrs2_encode(0.1, -0.2, 1.5, 0.0, 0, 0),
+            mav.vision_position_estimate_encode(5, 1.0, 2.0, 3.0, 0, 0, 0.5, [0.01] * 21, 3),
+            mav.statustext_encode(4, b"depth hold", 0, 0)]
+    frames = [m.pack(mav, force_mavlink1=version == 1) for m in msgs]
+    ours = MavlinkBytes().feed(b"".join(frames))
+    ref = mavlink.MAVLink(None)
+    theirs = [ref.parse_char(bytearray(f)).to_dict() for f in frames]
+    assert len(ours) == len(theirs) == len(msgs)
+    for a, b in zip(ours, theirs, strict=True):
+        assert {k: v for k, v in a.items() if not k.startswith("_")} == b
+        assert all(type(a[k]) is type(b[k]) for k in b)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.integers(1, 400), min_size=1, max_size=30), st.integers(0, 2**32 - 1))
 def test_output_does_not_depend_on_how_the_stream_is_split(cuts: list[int], seed: int) -> None:

@@ -57,6 +57,7 @@ __all__ = [
     "ImuMotionNoise",
     "MotionInput",
     "euler_yaw_rate",
+    "levelled_accel",
     "motion_input_from",
 ]
 
@@ -355,11 +356,17 @@ def motion_input_from(
     f = np.asarray(accel_frd_mps2, dtype=np.float64).reshape(-1)
     if f.shape != (3,):
         return MotionInput(np.full(2, np.nan), float("nan"), float("nan"))
+    fx, fy, fz = f.tolist()
+    ax, ay = levelled_accel(fx, fy, fz, roll_rad, pitch_rad)
+    return MotionInput(np.array([ax, ay]), float(yaw_rate_rad_s), float(vz_mps))
+
+
+def levelled_accel(fx: float, fy: float, fz: float, roll_rad: float, pitch_rad: float
+                   ) -> tuple[float, float]:
+    """``(a_l,x, a_l,y)`` of :func:`motion_input_from` for a specific force given as floats."""
     cphi, sphi = math.cos(roll_rad), math.sin(roll_rad)
     cth, sth = math.cos(pitch_rad), math.sin(pitch_rad)
-    ax = cth * f[0] + sth * sphi * f[1] + sth * cphi * f[2]
-    ay = cphi * f[1] - sphi * f[2]
     # a_l,z = −sin θ f_x + cos θ sin φ f_y + cos θ cos φ f_z + g (not used: depth comes from
     # the pressure sensor, far better than doubly integrated accelerations), so g itself is
     # never needed here.
-    return MotionInput(np.array([ax, ay]), float(yaw_rate_rad_s), float(vz_mps))
+    return cth * fx + sth * sphi * fy + sth * cphi * fz, cphi * fy - sphi * fz

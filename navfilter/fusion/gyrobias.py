@@ -98,6 +98,7 @@ class GyroBiasTracker:
         self._last_e_t: int | None = None
         self._last_integral = 0.0
         self._ref_ns: int | None = None
+        self._bias: float | None = None  # bias_rad_s, until the next heading sample
         self._first_ns: int | None = None
         self._sw = self._st = self._se = self._stt = self._ste = 0.0
         self._e0: float | None = None
@@ -160,6 +161,7 @@ class GyroBiasTracker:
             self._stt *= decay
             self._ste *= decay
         self._last_e_t = t_ns
+        self._bias = None
         # Re-centre the time reference now and then (sums shift exactly: t → t − Δ).
         t = (t_ns - self._ref_ns) * 1e-9
         if t > c.window_s:
@@ -200,11 +202,11 @@ class GyroBiasTracker:
     @property
     def bias_rad_s(self) -> float:
         """The heading-rate bias to subtract from the gyro (rad/s), 0 while unknown."""
-        f = self._fit()
-        if f is None or not math.isfinite(f[0]):
-            return 0.0
-        m = self.config.max_bias_rad_s
-        return min(max(f[0], -m), m)
+        if self._bias is None:  # asked at the IMU rate, changed at the compass rate
+            f = self._fit()
+            m = self.config.max_bias_rad_s
+            self._bias = 0.0 if f is None or not math.isfinite(f[0]) else min(max(f[0], -m), m)
+        return self._bias
 
     @property
     def sigma_rad_s(self) -> float:

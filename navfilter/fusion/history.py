@@ -94,11 +94,14 @@ class InputAccumulator:
     """
 
     def __init__(self, t0_ns: int, max_hold_ns: int) -> None:
+        # The held input as floats (ax, ay, ψ̇, vz) and, once asked for, as a MotionInput: the
+        # IMU path holds a new input at 50 Hz and takes one at 10 Hz, numpy per sample cost more.
+        self._held: tuple[float, float, float, float] | None = None
         self._u: MotionInput | None = None
         self._u_t = t0_ns
         self._t = t0_ns
         self._start = t0_ns
-        self._acc = np.zeros(2)
+        self._ax = self._ay = 0.0
         self._rate = 0.0
         self._vz = 0.0
         self._unmeasured = 0.0
@@ -106,6 +109,9 @@ class InputAccumulator:
 
     @property
     def current(self) -> MotionInput | None:
+        if self._u is None and self._held is not None:
+            ax, ay, r, vz = self._held
+            self._u = MotionInput(np.array([ax, ay]), r, vz)
         return self._u
 
     @property
@@ -115,26 +121,35 @@ class InputAccumulator:
     def restart(self, t_ns: int) -> None:
         """Forget the integral (not the held input) and start again at ``t_ns``."""
         self._t = self._start = t_ns
-        self._acc = np.zeros(2)
-        self._rate = self._vz = self._unmeasured = 0.0
+        self._ax = self._ay = self._rate = self._vz = self._unmeasured = 0.0
 
     def advance(self, t_ns: int) -> None:
         if t_ns <= self._t:
             return
         end = self._t
-        if self._u is not None:
+        held = self._held
+        if held is not None:
             end = min(t_ns, max(self._t, self._u_t + self.max_hold_ns))
             if end > self._t:
                 w = (end - self._t) * 1e-9
-                self._acc = self._acc + w * self._u.accel_body_mps2
-                self._rate += w * self._u.yaw_rate_rad_s
-                self._vz += w * self._u.vz_mps
+                self._ax += w * held[0]
+                self._ay += w * held[1]
+                self._rate += w * held[2]
+                self._vz += w * held[3]
         self._unmeasured += (t_ns - end) * 1e-9  # no input, or a stale one
         self._t = t_ns
 
     def hold(self, u: MotionInput, t_ns: int) -> None:
-        self.advance(t_ns)
+        a = u.accel_body_mps2
+        self.hold_values(float(a[0]), float(a[1]), u.yaw_rate_rad_s, u.vz_mps, t_ns)
         self._u = u
+
+    def hold_values(self, ax_mps2: float, ay_mps2: float, yaw_rate_rad_s: float, vz_mps: float,
+                    t_ns: int) -> None:
+        """:meth:`hold` of ``MotionInput((ax, ay), ψ̇, vz)`` given as floats."""
+        self.advance(t_ns)
+        self._held = (ax_mps2, ay_mps2, yaw_rate_rad_s, vz_mps)
+        self._u = None
         self._u_t = t_ns
 
     def take(self, t_ns: int) -> MotionInput:
@@ -142,13 +157,14 @@ class InputAccumulator:
         self.advance(t_ns)
         span = (self._t - self._start) * 1e-9
         if span <= 0:
-            u = self._u if self._u is not None else MotionInput.zero()
-        elif self._u is not None and self._u_t <= self._start and (
+            u = self.current or MotionInput.zero()
+        elif self._held is not None and self._u_t <= self._start and (
             self._t <= self._u_t + self.max_hold_ns
         ):
-            u = self._u  # constant over the whole interval: exactly the held input
+            u = self.current or MotionInput.zero()  # constant over the interval: the held input
         else:
-            u = MotionInput(self._acc / span, self._rate / span, self._vz / span, self._unmeasured)
+            u = MotionInput(np.array([self._ax / span, self._ay / span]), self._rate / span,
+                            self._vz / span, self._unmeasured)
         self.restart(t_ns)
         return u
 

@@ -110,7 +110,7 @@ from navfilter.core.motion import (
     ImuMotionNoise,
     MotionInput,
     euler_yaw_rate,
-    motion_input_from,
+    levelled_accel,
 )
 from navfilter.core.pf import ParticleEstimator
 from navfilter.core.state import DIM, Belief, State
@@ -392,7 +392,7 @@ class _Sensitivity:
 
 
 def _finite(*v: float) -> bool:
-    return all(math.isfinite(x) for x in v)
+    return all(map(math.isfinite, v))
 
 
 class _TrackRebuilder:
@@ -438,6 +438,8 @@ class NavigationPipeline:
         self._cutter = SectorCutter(c.sector_grad, min_pings=3)
         self._attitudes = AttitudeHistory(max(round(c.track_s * NS), 1))
         self._queue: list[tuple[int, int, Any]] = []
+        self._window_ns = round(c.reorder_window_s * NS)
+        self._track_ns = round(c.track_s * NS)
         self._seq = itertools.count()
         self._front_ns: int | None = None
         self._newest_ns: int | None = None
@@ -544,9 +546,13 @@ class NavigationPipeline:
         self._jump_run = 0
         if self._front_ns is not None and t < self._front_ns:
             return self._late(event)
+        if self._newest_ns is None or t > self._newest_ns:
+            self._newest_ns = t
+        release = self._newest_ns - self._window_ns
+        if not self._queue and t <= release:
+            self._front_ns = t  # what the buffer would do, without it (the in-order case)
+            return self._process(event)
         heapq.heappush(self._queue, (t, next(self._seq), event))
-        self._newest_ns = t if self._newest_ns is None else max(self._newest_ns, t)
-        release = self._newest_ns - round(c.reorder_window_s * NS)
         out: list[StepOutput] = []
         while self._queue and self._queue[0][0] <= release:
             _, _, ev = heapq.heappop(self._queue)
@@ -632,10 +638,6 @@ class NavigationPipeline:
     def _valid(self, ev: Any) -> bool:
         if isinstance(ev, AttitudeSample):
             return _finite(ev.roll_rad, ev.pitch_rad, ev.yaw_rad)
-        if isinstance(ev, ImuSample):
-            a, g = np.asarray(ev.accel_mps2), np.asarray(ev.gyro_rad_s)
-            return a.shape == (3,) and g.shape == (3,) and bool(
-                np.all(np.isfinite(a)) and np.all(np.isfinite(g)))
         if isinstance(ev, DepthSample):
             return _finite(ev.depth_m)
         if isinstance(ev, Measurement):
@@ -643,8 +645,9 @@ class NavigationPipeline:
         return True
 
     def _process(self, ev: Any) -> list[StepOutput]:
-        c = self.config
         t = int(ev.t_ns)
+        if isinstance(ev, ImuSample):
+            return self._imu(ev, t)
         if not self._valid(ev):
             self.counters.nonfinite += 1
             return []
@@ -672,16 +675,6 @@ class NavigationPipeline:
             if m is not None:
                 obs.append(m)
                 self._pf_heading_prior(ev)
-        elif isinstance(ev, ImuSample):
-            if self._last_imu_ns is not None and t - self._last_imu_ns > self._acc_hold_ns:
-                self.counters.input_gaps += 1
-            self._last_imu_ns = t
-            att = self._att
-            assert att is not None  # started implies an attitude
-            g = np.asarray(ev.gyro_rad_s, dtype=np.float64)
-            rate = euler_yaw_rate(att.roll_rad, att.pitch_rad, float(g[1]), float(g[2]))
-            new_u = self._plausible(motion_input_from(ev.accel_mps2, att.roll_rad, att.pitch_rad,
-                                                      self._unbiased_rate(t, rate)))
         elif isinstance(ev, DepthSample):
             m = self._measurement_of(ev)
             if m is not None:
@@ -698,7 +691,37 @@ class NavigationPipeline:
         for scan in sectors:
             reports += self._sector(scan, t)
         self._pending += reports
-        self._track.drop_before(t - round(c.track_s * NS))
+        self._track.drop_before(t - self._track_ns)
+        return self._output(t)
+
+    def _imu(self, ev: ImuSample, t: int) -> list[StepOutput]:
+        """:meth:`_process` of an IMU sample, on floats (50 Hz: the hot path)."""
+        fx, fy, fz = ev.accel_mps2.tolist()
+        _, gy, gz = g = ev.gyro_rad_s.tolist()
+        if not _finite(fx, fy, fz, *g):
+            self.counters.nonfinite += 1
+            return []
+        if not self._started:
+            self.counters.before_start += 1
+            return []
+        if self._last_imu_ns is not None and t - self._last_imu_ns > self._acc_hold_ns:
+            self.counters.input_gaps += 1
+        self._last_imu_ns = t
+        att = self._att
+        assert att is not None  # started implies an attitude
+        rate = self._unbiased_rate(t, euler_yaw_rate(att.roll_rad, att.pitch_rad, gy, gz))
+        ax, ay = levelled_accel(fx, fy, fz, att.roll_rad, att.pitch_rad)
+        c = self.config
+        plausible = _finite(ax, ay, rate) and (
+            math.hypot(ax, ay) <= c.max_accel_mps2 and abs(rate) <= c.max_yaw_rate_rad_s)
+        if not plausible:
+            self.counters.absurd_input += 1
+        reports = self._advance(t, [], force=self._echo_mode)
+        if plausible:
+            self._acc.hold_values(ax, ay, rate, 0.0, t)
+        if reports:
+            self._pending += reports
+        self._track.drop_before(t - self._track_ns)
         return self._output(t)
 
     def _unbiased_rate(self, t: int, rate: float) -> float:
