@@ -12,9 +12,11 @@ Update (measurement ``z``, model ``h``, noise ``R``)::
     reject when z or R is not finite, R or S not SPD, or NIS > gate
     K = P⁻ Hᵀ S⁻¹,  x = x⁻ + K y,  P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form)
 
-filterpy 2.0.0's ``ExtendedKalmanFilter.update`` already uses the Joseph form (read in its source,
-and pinned by a test), so the wrapper only passes the angle-aware residual, then symmetrises P
-and re-wraps the angles. ``predict_update`` is never used (it evaluates H before predicting).
+filterpy's ``ExtendedKalmanFilter`` holds the state and predicts. Its ``update`` (the Joseph form
+too) is written out here instead, on the ``PHᵀ``, ``S`` and angle-aware residual the gate has
+computed already: filterpy's recomputes them, inverts ``S`` with ``scipy.linalg.inv`` and
+deep-copies ``z``; ``bench/navigation.py``'s predict + wall update went from 13 600 to the figure
+in the commit that made this change. P is then symmetrised and the angles re-wrapped.
 
 Guards: a step that would leave a non-finite state or a covariance that is not symmetric positive
 definite is undone and counted (``counters["numerical"]``); the estimator never hands out such a
@@ -96,6 +98,18 @@ def _small_nis(y: NDArray[np.float64], S: NDArray[np.float64]) -> float:
         y0, y1 = float(y[0]), float(y[1])
         return (d * y0 * y0 - 2.0 * b * y0 * y1 + a * y1 * y1) / (a * d - b * b)
     return nis_of(y, S)
+
+
+def _spd_inverse(S: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``S⁻¹`` of a symmetric positive definite ``S``; closed form for 1×1 and 2×2."""
+    k = S.shape[0]
+    if k == 1:
+        return 1.0 / S
+    if k == 2:
+        a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+        det = a * d - b * b
+        return np.array([[d / det, -b / det], [-b / det, a / det]])
+    return np.linalg.inv(S)
 
 
 def _wrap_angles(x: NDArray[np.float64]) -> None:
@@ -250,7 +264,8 @@ class EkfEstimator:
         H = model.jacobian(x0)
         z_hat = model.h(x0)
         y = model.residual(z, z_hat)
-        S = H @ (P0 @ H.T) + R
+        PHt = P0 @ H.T
+        S = H @ PHt + R
         S = 0.5 * (S + S.T)
         nis = _small_nis(y, S)
         if not math.isfinite(nis):
@@ -259,11 +274,16 @@ class EkfEstimator:
         if nis > m.gate_chi2:
             return self._reject(m, "rejected_gate",
                                 f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
-        # filterpy recomputes S, K and the Joseph update from H, ẑ and the residual; the
-        # residual already computed is handed back rather than recomputed.
+        # filterpy's update, written out on what the gate has already computed (PHᵀ, S, y):
+        # filterpy's own recomputes them, inverts S with scipy.linalg.inv and deep-copies z,
+        # twice the time of the whole update here (module docstring).
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
-            kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: z_hat, R=R,
-                      residual=lambda _z, _zh: y)
+            K = PHt @ _spd_inverse(S)
+            kf.x = x0 + K @ y
+            # Joseph, (I − KH) P (I − KH)ᵀ + K R Kᵀ, multiplied out on the thin factors:
+            # A = (I − KH) P = P − K (PHᵀ)ᵀ, A (I − KH)ᵀ = A − (A Hᵀ) Kᵀ (P symmetric).
+            A = P0 - K @ PHt.T
+            kf.P = A - (A @ H.T) @ K.T + K @ R @ K.T
             ok = self._accept_step(x0, P0, check_pd=True)
         if not ok:
             return self._reject(m, "rejected_numerical",

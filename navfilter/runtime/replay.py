@@ -19,7 +19,7 @@ import math
 import os
 import time
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,7 @@ from navfilter.core.state import DIM, State
 from navfilter.fusion.metrics import error_stats
 from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.live import RecordingHooks, run_metadata
-from navfilter.runtime.logfile import LogError, LogFile, LogReport
+from navfilter.runtime.logfile import LogError, LogFile, LogMessage, LogReport
 from navfilter.runtime.navigator import Navigator
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig, load_run_config, parse_run_config
@@ -202,19 +202,20 @@ def config_of(lf: LogFile, config_path: str | Path | None,
     return parse_run_config(table)
 
 
-def read_track(lf: LogFile, topic: str = ESTIMATE_TOPIC) -> Track:
-    """The estimates recorded on ``topic``."""
+def read_track(lf: LogFile, topic: str = ESTIMATE_TOPIC,
+               messages: Iterable[LogMessage] | None = None) -> Track:
+    """The estimates recorded on ``topic`` (``messages``: those already read from ``lf``)."""
     rows = []
-    for m in lf.messages([topic]):
+    for m in lf.messages([topic]) if messages is None else messages:
         d = lf.decode_json(m)
         rows.append((int(d["t_ns"]), d["x"], d["P"], bool(d["fixed"])))
     return Track.of(rows)
 
 
-def read_truth(lf: LogFile) -> Truth | None:
+def read_truth(lf: LogFile, messages: Iterable[LogMessage] | None = None) -> Truth | None:
     """``/truth/pose`` samples, or None when the log has none."""
     t, xy, yaw = [], [], []
-    for m in lf.messages([TRUTH_TOPIC]):
+    for m in lf.messages([TRUTH_TOPIC]) if messages is None else messages:
         p = lf.decode_proto(m)
         t.append(m.log_time_ns)
         xy.append((p.pose.position.x, p.pose.position.y))
@@ -260,11 +261,13 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
                         on_features=hooks.features if hooks else None)
         started = time.perf_counter()
         try:
-            t0, t1, chunks = _feed(lf, nav, rec, progress)
+            # One pass over the chunks: the recorded estimates and truth come with the bytes.
+            kept: dict[str, list[LogMessage]] = {ESTIMATE_TOPIC: [], TRUTH_TOPIC: []}
+            t0, t1, chunks = _feed(lf, nav, rec, progress, kept)
             wall_s = time.perf_counter() - started
             report = lf.report
-            original = read_track(lf)
-            truth = read_truth(lf)
+            original = read_track(lf, messages=kept[ESTIMATE_TOPIC])
+            truth = read_truth(lf, messages=kept[TRUTH_TOPIC])
             if rec is not None:
                 if truth is not None:
                     for i in range(truth.t_ns.shape[0]):
@@ -284,8 +287,10 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
                         original, truth, chunks, span, wall_s, nav.counters, tuple(reports))
 
 
-def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool) -> tuple[int, int, int]:
-    """Feed the raw chunks in file order; returns (first, last log time, chunks)."""
+def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool,
+          kept: dict[str, list[LogMessage]]) -> tuple[int, int, int]:
+    """Feed the raw chunks in file order, collecting the messages of the topics in ``kept``;
+    returns (first, last log time, chunks)."""
     bar = None
     if progress:
         from tqdm import tqdm
@@ -294,11 +299,14 @@ def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool) -> 
                    bar_format="{desc}: {n:.0f} {unit} [{elapsed}, {rate_fmt}]")
     t0 = t1 = shown = 0
     n = 0
-    for m in lf.messages(RAW_TOPICS):
+    for m in lf.messages([*RAW_TOPICS, *kept]):
+        source = RAW_TOPICS.get(m.topic)
+        if source is None:
+            kept[m.topic].append(m)
+            continue
         t = m.log_time_ns
         if n == 0:
             t0 = shown = t
-        source = RAW_TOPICS[m.topic]
         if rec is not None:
             rec.raw(source, t, m.data)  # type: ignore[arg-type]
         nav.feed(source, t, m.data)  # type: ignore[arg-type]
