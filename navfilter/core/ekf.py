@@ -109,7 +109,8 @@ def _spd_inverse(S: NDArray[np.float64]) -> NDArray[np.float64]:
         a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
         det = a * d - b * b
         return np.array([[d / det, -b / det], [-b / det, a / det]])
-    return np.linalg.inv(S)
+    inv: NDArray[np.float64] = np.linalg.inv(S).astype(np.float64, copy=False)
+    return inv
 
 
 def _wrap_angles(x: NDArray[np.float64]) -> None:
