@@ -89,6 +89,38 @@ def build_pipeline(cfg: RunConfig) -> NavigationPipeline:
     return NavigationPipeline.with_ekf(pc, noise)
 
 
+class ChunkDecoder:
+    """Chunks → events: the time stamps made non-decreasing (module docstring), then the link's
+    decoder. Deterministic, and independent of the pipeline: replay may run it in another
+    process (:mod:`navfilter.runtime.replay`)."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.sonar = SonarIngest()
+        mv = cfg.mavlink
+        self.mavlink = MavlinkIngest(tuple(mv.streams_hz), surface_pressure_hpa=mv.surface_pressure_hpa,
+                                     water_density_kg_m3=mv.water_density_kg_m3)
+        self.t_last_ns: int | None = None
+        self.chunks = 0
+        self.clamped = 0
+
+    def decode(self, source: Source, t_ns: int, data: bytes
+               ) -> tuple[int, list[Ping], list[Sample]]:
+        """``(event time, pings, samples)`` of one chunk."""
+        self.chunks += 1
+        if self.t_last_ns is not None and t_ns < self.t_last_ns:
+            self.clamped += 1
+            t_ns = self.t_last_ns
+        self.t_last_ns = t_ns
+        if source == "sonar":
+            return t_ns, self.sonar.feed(t_ns, data), []
+        return t_ns, [], self.mavlink.feed(t_ns, data)
+
+    @property
+    def counters(self) -> dict[str, Any]:
+        return {"chunks": self.chunks, "clamped_times": self.clamped,
+                "sonar": self.sonar.counters, "mavlink": self.mavlink.counters}
+
+
 @dataclass(frozen=True)
 class Fed:
     """What one chunk produced: the decoded events and the pipeline's outputs."""
@@ -113,47 +145,36 @@ class Navigator:
                  | None = None) -> None:
         self.cfg = cfg
         self.pipeline = build_pipeline(cfg)
-        self.sonar = SonarIngest()
-        mv = cfg.mavlink
-        self.mavlink = MavlinkIngest(tuple(mv.streams_hz), surface_pressure_hpa=mv.surface_pressure_hpa,
-                                     water_density_kg_m3=mv.water_density_kg_m3)
+        self.decoder = ChunkDecoder(cfg)
         self.on_event = on_event
         self.on_output = on_output
         self.on_features = on_features
-        self.t_last_ns: int | None = None
         self.latest: StepOutput | None = None
         self.attitude: AttitudeSample | None = None
-        self.chunks = 0
-        self.clamped = 0
         self._converged = False
         self._converged_resets = 0
 
     def feed(self, source: Source, t_ns: int, data: bytes) -> Fed:
         """Decode one chunk and run its events through the pipeline."""
-        self.chunks += 1
-        if self.t_last_ns is not None and t_ns < self.t_last_ns:
-            self.clamped += 1
-            t_ns = self.t_last_ns
-        self.t_last_ns = t_ns
-        pings: list[Ping] = []
-        samples: list[Sample] = []
-        if source == "sonar":
-            pings = self.sonar.feed(t_ns, data)
-            events: list[Ping | Sample] = list(pings)
-        else:
-            samples = self.mavlink.feed(t_ns, data)
-            events = list(samples)
+        _, pings, samples = self.decoder.decode(source, t_ns, data)
+        return self.feed_events(pings, samples)
+
+    def feed_events(self, pings: list[Ping], samples: list[Sample]) -> Fed:
+        """Run one chunk's decoded events (:meth:`ChunkDecoder.decode`) through the pipeline."""
         outputs: list[StepOutput] = []
-        for ev in events:
+        step, on_event = self.pipeline.step, self.on_event
+        for ev in pings or samples:
             if isinstance(ev, AttitudeSample):
                 self.attitude = ev
-            if self.on_event is not None:
-                self.on_event(ev)
-            outputs += self.pipeline.step(ev)
-        for out in outputs:
-            self.latest = out
+            if on_event is not None:
+                on_event(ev)
+            out = step(ev)
+            if out:
+                outputs += out
+        for o in outputs:
+            self.latest = o
             if self.on_output is not None:
-                self.on_output(out)
+                self.on_output(o)
         ext = self.pipeline.extractions
         while ext:
             t_ref, features = ext.popleft()
@@ -224,6 +245,4 @@ class Navigator:
 
     @property
     def counters(self) -> dict[str, Any]:
-        return {"chunks": self.chunks, "clamped_times": self.clamped,
-                "sonar": self.sonar.counters, "mavlink": self.mavlink.counters,
-                "pipeline": self.pipeline.counters.as_dict()}
+        return {**self.decoder.counters, "pipeline": self.pipeline.counters.as_dict()}

@@ -8,6 +8,10 @@ config's answer on the same data. The replay writes a new log with its own outpu
 original's ground truth, when there is one) to a temporary name, renamed only once complete:
 nothing half-written is left behind.
 
+Speed: with ``decode_process`` (the CLI's default on a machine with two cores or more) a forked
+process reads the log and decodes the bytes into events while this one runs the pipeline; the
+events, and so the estimates, are the same as when one process does both.
+
 Comparison: against the ground truth (``/truth/pose``, simulated runs) — horizontal RMSE, p95 and
 max of the fixed estimates, for the original run and the replay; else against the original run's
 estimates — how many are identical and by how much the others moved.
@@ -16,26 +20,30 @@ estimates — how many are identical and by how much the others moved.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import time
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from imu.decode import Sample
 from navfilter.core.measurement import UpdateReport
 from navfilter.core.state import DIM, State
 from navfilter.fusion.metrics import error_stats
 from navfilter.fusion.pipeline import StepOutput
 from navfilter.runtime.live import RecordingHooks, run_metadata
 from navfilter.runtime.logfile import LogError, LogFile, LogMessage, LogReport
-from navfilter.runtime.navigator import Navigator
+from navfilter.runtime.navigator import ChunkDecoder, Navigator
 from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig, load_run_config, parse_run_config
+from sonar.ping import Ping
 
 __all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth", "replay"]
 
@@ -228,8 +236,10 @@ def read_truth(lf: LogFile, messages: Iterable[LogMessage] | None = None) -> Tru
 
 def replay(log_in: str | Path, *, config_path: str | Path | None = None,
            overrides: Mapping[tuple[str, str], Any] | None = None, log_out: str | Path | None = None,
-           progress: bool = False, on_output: Callable[[StepOutput], None] | None = None) -> ReplayResult:
-    """Re-run ``log_in`` (module docstring). ``log_out`` None: write no new log."""
+           progress: bool = False, on_output: Callable[[StepOutput], None] | None = None,
+           decode_process: bool = False) -> ReplayResult:
+    """Re-run ``log_in`` (module docstring). ``log_out`` None: write no new log.
+    ``decode_process``: read and decode the log in a second process (module docstring)."""
     try:
         lf = LogFile.open(log_in)
     except LogError as e:
@@ -261,13 +271,14 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
                         on_features=hooks.features if hooks else None)
         started = time.perf_counter()
         try:
-            # One pass over the chunks: the recorded estimates and truth come with the bytes.
-            kept: dict[str, list[LogMessage]] = {ESTIMATE_TOPIC: [], TRUTH_TOPIC: []}
-            t0, t1, chunks = _feed(lf, nav, rec, progress, kept)
+            if decode_process:
+                chunks_in, finish = _decoded_elsewhere(lf.path, cfg, rec is not None)
+            else:
+                chunks_in, finish = _decoded_here(lf, nav.decoder)
+            t0, t1, chunks = _feed(chunks_in, nav, rec, progress)
+            report, decoded, original, truth = finish()
+            counters = {**decoded, "pipeline": nav.pipeline.counters.as_dict()}
             wall_s = time.perf_counter() - started
-            report = lf.report
-            original = read_track(lf, messages=kept[ESTIMATE_TOPIC])
-            truth = read_truth(lf, messages=kept[TRUTH_TOPIC])
             if rec is not None:
                 if truth is not None:
                     for i in range(truth.t_ns.shape[0]):
@@ -284,13 +295,107 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
         os.replace(tmp, log_out)
     span = (t1 - t0) / 1e9 if chunks else 0.0
     return ReplayResult(Path(log_in), Path(log_out) if log_out else None, cfg, report, Track.of(rows),
-                        original, truth, chunks, span, wall_s, nav.counters, tuple(reports))
+                        original, truth, chunks, span, wall_s, counters, tuple(reports))
 
 
-def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool,
-          kept: dict[str, list[LogMessage]]) -> tuple[int, int, int]:
-    """Feed the raw chunks in file order, collecting the messages of the topics in ``kept``;
-    returns (first, last log time, chunks)."""
+Decoded = tuple[str, int, bytes, list[Ping], list[Sample]]
+"""One raw chunk: source, log time, its bytes (empty when not recorded), its pings, its samples."""
+Finished = tuple[LogReport, dict[str, Any], Track, "Truth | None"]
+"""After the last chunk: the reading pass's report, the decoders' counters, the recorded
+estimates and the truth."""
+
+
+def _decoded_here(lf: LogFile, dec: ChunkDecoder
+                  ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
+    """The raw chunks decoded in this process, in file order. One pass over the chunks: the
+    recorded estimates and truth are collected on the way."""
+    kept: dict[str, list[LogMessage]] = {ESTIMATE_TOPIC: [], TRUTH_TOPIC: []}
+
+    def chunks() -> Iterator[Decoded]:
+        for m in lf.messages([*RAW_TOPICS, *kept]):
+            source = RAW_TOPICS.get(m.topic)
+            if source is None:
+                kept[m.topic].append(m)
+                continue
+            _, pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
+            yield source, m.log_time_ns, m.data, pings, samples
+
+    def finish() -> Finished:
+        return (lf.report, dec.counters, read_track(lf, messages=kept[ESTIMATE_TOPIC]),
+                read_truth(lf, messages=kept[TRUTH_TOPIC]))
+
+    return chunks(), finish
+
+
+_BATCH = 500
+"""Chunks per message from the decoding process."""
+
+
+def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connection) -> None:
+    """The decoding process: :func:`_decoded_here`'s chunks sent in batches, then
+    ``("done", *finished)``, or ``("failed", reason)``."""
+    try:
+        with LogFile.open(path) as lf:
+            chunks, finish = _decoded_here(lf, ChunkDecoder(cfg))
+            batch: list[Decoded] = []
+            for c in chunks:
+                batch.append(c if with_bytes else (c[0], c[1], b"", c[3], c[4]))
+                if len(batch) >= _BATCH:
+                    conn.send(batch)
+                    batch = []
+            conn.send(batch)
+            conn.send(("done", *finish()))
+    except BaseException as e:  # noqa: BLE001 - whatever it is, the replay must hear of it
+        conn.send(("failed", f"{type(e).__name__}: {e}"))
+    finally:
+        conn.close()
+
+
+def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
+                       ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
+    """:func:`_decoded_here` run in a forked process while this one runs the pipeline: reading
+    and decoding take a third of a replay, and the events are the same (the decoders do not
+    depend on the pipeline), so the estimates are too."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_decode_worker, args=(path, cfg, with_bytes, send),
+                       name="navfilter-replay-decode", daemon=True)
+    proc.start()
+    send.close()
+    end: list[Any] = []
+
+    def chunks() -> Iterator[Decoded]:
+        try:
+            while True:
+                try:
+                    item = recv.recv()
+                except EOFError:
+                    raise ReplayError(f"{path}: the decoding process died "
+                                      f"(exit code {proc.exitcode})") from None
+                if isinstance(item, list):
+                    yield from item
+                elif item[0] == "done":
+                    end.extend(item[1:])
+                    return
+                else:
+                    raise ReplayError(f"{path}: decoding failed: {item[1]}")
+        finally:
+            recv.close()
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.kill()
+
+    def finish() -> Finished:
+        report, counters, original, truth = end
+        return report, counters, original, truth
+
+    return chunks(), finish
+
+
+def _feed(chunks: Iterable[Decoded], nav: Navigator, rec: Recorder | None, progress: bool
+          ) -> tuple[int, int, int]:
+    """Run the decoded chunks through ``nav`` (and record their bytes); returns (first, last log
+    time, chunks)."""
     bar = None
     if progress:
         from tqdm import tqdm
@@ -299,17 +404,12 @@ def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool,
                    bar_format="{desc}: {n:.0f} {unit} [{elapsed}, {rate_fmt}]")
     t0 = t1 = shown = 0
     n = 0
-    for m in lf.messages([*RAW_TOPICS, *kept]):
-        source = RAW_TOPICS.get(m.topic)
-        if source is None:
-            kept[m.topic].append(m)
-            continue
-        t = m.log_time_ns
+    for source, t, data, pings, samples in chunks:
         if n == 0:
             t0 = shown = t
         if rec is not None:
-            rec.raw(source, t, m.data)  # type: ignore[arg-type]
-        nav.feed(source, t, m.data)  # type: ignore[arg-type]
+            rec.raw(source, t, data)  # type: ignore[arg-type]
+        nav.feed_events(pings, samples)
         n += 1
         t1 = max(t1, t)
         if bar is not None and t1 - shown >= 1_000_000_000:
@@ -318,4 +418,3 @@ def _feed(lf: LogFile, nav: Navigator, rec: Recorder | None, progress: bool,
     if bar is not None:
         bar.close()
     return t0, t1, n
-
