@@ -44,6 +44,7 @@ from navfilter.core.state import ANGULAR_STATES, DIM, Belief, is_symmetric_pd
 __all__ = ["EkfEstimator"]
 
 _ANG = [int(i) for i in ANGULAR_STATES]
+_EYE_FLAT = np.eye(DIM).ravel()
 _potrf = lapack.dpotrf
 
 
@@ -230,7 +231,7 @@ class EkfEstimator:
         kf.dt_s = dt
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
-            ok = self._accept_step(x0, P0, q_min_eig=self._q_min_eig)
+            ok = self._accept_step(x0, P0, q_min_eig=self._q_min_eig, wrapped=True)
         if not ok:
             self._counters["numerical"] += 1
             return self.belief
@@ -267,7 +268,8 @@ class EkfEstimator:
         y = model.residual(z, z_hat)
         PHt = P0 @ H.T
         S = H @ PHt + R
-        S = 0.5 * (S + S.T)
+        if k > 1:
+            S = 0.5 * (S + S.T)
         nis = _small_nis(y, S)
         if not math.isfinite(nis):
             return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD",
@@ -296,8 +298,9 @@ class EkfEstimator:
     # Guards ------------------------------------------------------------------------------
 
     def _accept_step(self, x0: NDArray[np.float64], P0: NDArray[np.float64],
-                     q_min_eig: float = 0.0, check_pd: bool = False) -> bool:
-        """Symmetrise P and wrap the angles of the filter's new state; undo it when unusable.
+                     q_min_eig: float = 0.0, check_pd: bool = False, wrapped: bool = False) -> bool:
+        """Symmetrise P and wrap the angles of the filter's new state (unless ``wrapped``: the
+        motion model's ``f`` wraps them); undo it when unusable.
 
         ``q_min_eig``: smallest eigenvalue of the ``Q`` just added (predict). ``F P Fᵀ`` of a
         positive definite ``P`` is positive semi-definite up to rounding of order
@@ -312,12 +315,13 @@ class EkfEstimator:
             x = np.array(x, dtype=np.float64).reshape(DIM)
         P = kf.P
         P = 0.5 * (P + P.T)
-        _wrap_angles(x)
-        # One reduction catches NaN and inf anywhere (an overflowing sum is rejected too, which
-        # is right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky
+        if not wrapped:
+            _wrap_angles(x)
+        # Two dot products catch NaN and inf anywhere (an overflow is rejected too, which is
+        # right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky
         # (LAPACK's dpotrf directly: numpy's wrapper costs 4x more on a 9x9).
-        tr = float(P.trace())
-        ok = math.isfinite(float(x.sum()) + tr)
+        tr = float(P.ravel().dot(_EYE_FLAT))  # the trace, and NaN if any P_ij is NaN or inf
+        ok = math.isfinite(float(x.dot(x)) + tr)
         if ok and (check_pd or not q_min_eig > 1e-9 * tr):
             ok = _potrf(P, lower=1, clean=0)[1] == 0
         if not ok:
