@@ -67,22 +67,27 @@ class AttitudeHistory:
 
     def add(self, sample: AttitudeSample) -> bool:
         """Insert ``sample`` in time order; returns whether it was kept."""
-        if not all(math.isfinite(v) for v in (sample.roll_rad, sample.pitch_rad, sample.yaw_rad)):
+        if not all(map(math.isfinite, (sample.roll_rad, sample.pitch_rad, sample.yaw_rad))):
             self.dropped_nonfinite += 1
             return False
         t = int(sample.t_ns)
-        if self._t and t < self._t[-1] - self.max_age_ns:
+        ts = self._t
+        if ts and t < ts[-1] - self.max_age_ns:
             self.dropped_old += 1
             return False
-        k = bisect.bisect_left(self._t, t)
-        if k < len(self._t) and self._t[k] == t:
-            self._s[k] = sample
-            self.replaced += 1
+        if not ts or t > ts[-1]:  # in order: the common case
+            ts.append(t)
+            self._s.append(sample)
         else:
-            self._t.insert(k, t)
-            self._s.insert(k, sample)
+            k = bisect.bisect_left(ts, t)
+            if ts[k] == t:
+                self._s[k] = sample
+                self.replaced += 1
+            else:
+                ts.insert(k, t)
+                self._s.insert(k, sample)
         # Prune everything older than the window behind the newest sample.
-        cut = bisect.bisect_left(self._t, self._t[-1] - self.max_age_ns)
+        cut = bisect.bisect_left(ts, ts[-1] - self.max_age_ns) if ts[0] < ts[-1] - self.max_age_ns else 0
         if cut:
             del self._t[:cut]
             del self._s[:cut]

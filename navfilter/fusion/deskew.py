@@ -118,14 +118,14 @@ class SectorCutter:
                        or ping.n_samples != last.n_samples)
             if changed or abs(step) > self.max_gap_grad:
                 out += self._emit()
-            elif step != 0 and self._direction != 0 and np.sign(step) != self._direction:
+            elif step != 0 and self._direction != 0 and (1 if step > 0 else -1) != self._direction:
                 out += self._emit()
             elif self._bin(ping.angle_grad) != self._bin(last.angle_grad) or (
                 self._travel_grad + abs(step) > self.sector_grad
             ):
                 out += self._emit()  # crossed a cut angle: this ping starts the next sector
             if step != 0 and self._pings:
-                self._direction = int(np.sign(step))
+                self._direction = 1 if step > 0 else -1
                 self._travel_grad += abs(step)
         self._pings.append(ping)
         return out

@@ -207,7 +207,7 @@ class PipelineConfig:
     compass_period_s: float = 0.2
     compass_sigma_rad: float = math.radians(0.5)
     heading_offset_sigma_rad: float = math.radians(5.0)
-    depth_period_s: float = 0.2
+    depth_period_s: float = 1.0
     depth_sigma_m: float = 0.02
     gate_probability: float = 0.997
     # Time handling.
