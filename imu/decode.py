@@ -290,7 +290,7 @@ class MavlinkDecoder:
     def decode(self, msg: Mapping[str, Any], t_ns: int | np.integer[Any]) -> Sample | None:
         """One message dict at receipt time ``t_ns`` → a sample, or ``None`` (counted) if dropped."""
         c = self.counters
-        mtype = msg.get("mavpackettype") if isinstance(msg, Mapping) else None
+        mtype = msg.get("mavpackettype") if type(msg) is dict or isinstance(msg, Mapping) else None
         if not isinstance(mtype, str) or mtype not in HANDLED_TYPES:
             c.unknown_type += 1
             c.last_reject = f"unknown message type {mtype!r}"
@@ -299,7 +299,7 @@ class MavlinkDecoder:
             c.not_accepted += 1
             c.last_reject = f"{mtype} not accepted"
             return None
-        if isinstance(t_ns, bool) or not isinstance(t_ns, int | np.integer):
+        if type(t_ns) is not int and (isinstance(t_ns, bool) or not isinstance(t_ns, int | np.integer)):
             c.bad_time += 1
             c.last_reject = f"{mtype}: t_ns must be an integer, got {t_ns!r}"
             return None
@@ -326,9 +326,11 @@ class MavlinkDecoder:
             r, p, y = (_number(msg, k) for k in _ATTITUDE_FIELDS)
             return AttitudeSample(t_ns, r, p, wrap_angle_rad(y), math.nan, math.nan, math.nan, source=mtype)
         if mtype in IMU_TYPES:
-            acc = np.array([_number(msg, k) for k in _ACC_FIELDS]) * (1e-3 * STANDARD_GRAVITY_MPS2)
-            gyro = np.array([_number(msg, k) for k in _GYRO_FIELDS]) * 1e-3
-            return ImuSample(t_ns, acc, gyro, source=mtype)
+            # mg → m/s², mrad/s → rad/s on floats: the sample makes its arrays once.
+            k = 1e-3 * STANDARD_GRAVITY_MPS2
+            acc = tuple(_number(msg, f) * k for f in _ACC_FIELDS)
+            gyro = tuple(_number(msg, f) * 1e-3 for f in _GYRO_FIELDS)
+            return ImuSample(t_ns, acc, gyro, source=mtype)  # type: ignore[arg-type]
         if mtype in PRESSURE_TYPES:
             depth = self.config.depth_from_pressure_m(_number(msg, "press_abs"))
             return DepthSample(t_ns, depth, source=mtype)
