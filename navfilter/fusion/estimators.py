@@ -104,7 +104,9 @@ class PfAdapter:
         return self.estimator.t_ns
 
     def predict(self, u: MotionInput, t_ns: int) -> None:
-        self.estimator.predict(u, t_ns)
+        # propagate: predict without forming the belief (a weighted covariance of the cloud,
+        # a third of the pipeline's particle-filter time when formed at every step).
+        self.estimator.propagate(u, t_ns)
 
     def update(self, obs: Observation) -> UpdateReport:
         if isinstance(obs, EchoPoints):

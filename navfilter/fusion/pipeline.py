@@ -782,7 +782,7 @@ class NavigationPipeline:
             reports = list(res.reports)
         else:
             reports = self._history.step(self.adapter, self._acc.take(t), t, obs)
-            self._track.append(t, self.adapter.pose())
+            self._track.append(t, self._history.entries[-1].pose)  # the pose just recorded
         self._count_reports(reports)
         return reports
 
