@@ -290,9 +290,13 @@ def _detect_rows(
     if n == 0 or m < max(4, k_run + 1):
         return rng_out, strength, np.full(n, np.nan), np.full(n, np.nan)
     xs = x[:, b0:]
-    # One partition of the uint8 rows gives the median and both quartiles.
+    # The median and both quartiles of each uint8 row, as order statistics read off the rows'
+    # cumulative histograms: the same values as np.partition's, 4x faster on a sector's rows
+    # (0.17 vs 0.72 ms for 50 x 1150).
     cols = [(m - 1) // 2, m // 2, (m - 1) // 4, (3 * (m - 1)) // 4]
-    pf = np.partition(xs, sorted(set(cols)), axis=1)[:, cols].astype(np.float64)
+    cum = np.bincount((xs + (np.arange(n) * 256)[:, None]).ravel(),
+                      minlength=n * 256).reshape(n, 256).cumsum(axis=1)
+    pf = np.stack([(cum > c).argmax(axis=1) for c in cols], axis=1).astype(np.float64)
     floor = 0.5 * (pf[:, 0] + pf[:, 1])
     sigma = np.maximum((pf[:, 3] - pf[:, 2]) * _IQR_TO_SIGMA, cfg.min_noise_sigma)
     top = xs.max(axis=1).astype(np.float64)
