@@ -210,28 +210,33 @@ def config_of(lf: LogFile, config_path: str | Path | None,
     return parse_run_config(table)
 
 
-def read_track(lf: LogFile, topic: str = ESTIMATE_TOPIC,
-               messages: Iterable[LogMessage] | None = None) -> Track:
-    """The estimates recorded on ``topic`` (``messages``: those already read from ``lf``)."""
-    rows = []
-    for m in lf.messages([topic]) if messages is None else messages:
-        d = lf.decode_json(m)
-        rows.append((int(d["t_ns"]), d["x"], d["P"], bool(d["fixed"])))
-    return Track.of(rows)
+def _track_row(lf: LogFile, m: LogMessage) -> tuple[int, Any, Any, bool]:
+    d = lf.decode_json(m)
+    return int(d["t_ns"]), d["x"], d["P"], bool(d["fixed"])
 
 
-def read_truth(lf: LogFile, messages: Iterable[LogMessage] | None = None) -> Truth | None:
-    """``/truth/pose`` samples, or None when the log has none."""
-    t, xy, yaw = [], [], []
-    for m in lf.messages([TRUTH_TOPIC]) if messages is None else messages:
-        p = lf.decode_proto(m)
-        t.append(m.log_time_ns)
-        xy.append((p.pose.position.x, p.pose.position.y))
-        q = p.pose.orientation
-        yaw.append(2.0 * math.atan2(q.z, q.w))
-    if not t:
+def _truth_row(lf: LogFile, m: LogMessage) -> tuple[int, float, float, float]:
+    p = lf.decode_proto(m)
+    q = p.pose.orientation
+    return m.log_time_ns, p.pose.position.x, p.pose.position.y, 2.0 * math.atan2(q.z, q.w)
+
+
+def _truth_of(rows: Sequence[tuple[int, float, float, float]]) -> Truth | None:
+    if not rows:
         return None
-    return Truth(np.array(t, dtype=np.int64), np.array(xy, dtype=np.float64), np.array(yaw))
+    return Truth(np.array([r[0] for r in rows], dtype=np.int64),
+                 np.array([(r[1], r[2]) for r in rows], dtype=np.float64),
+                 np.array([r[3] for r in rows], dtype=np.float64))
+
+
+def read_track(lf: LogFile, topic: str = ESTIMATE_TOPIC) -> Track:
+    """The estimates recorded on ``topic``."""
+    return Track.of([_track_row(lf, m) for m in lf.messages([topic])])
+
+
+def read_truth(lf: LogFile) -> Truth | None:
+    """``/truth/pose`` samples, or None when the log has none."""
+    return _truth_of([_truth_row(lf, m) for m in lf.messages([TRUTH_TOPIC])])
 
 
 def replay(log_in: str | Path, *, config_path: str | Path | None = None,
@@ -308,21 +313,24 @@ estimates and the truth."""
 def _decoded_here(lf: LogFile, dec: ChunkDecoder
                   ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
     """The raw chunks decoded in this process, in file order. One pass over the chunks: the
-    recorded estimates and truth are collected on the way."""
-    kept: dict[str, list[LogMessage]] = {ESTIMATE_TOPIC: [], TRUTH_TOPIC: []}
+    recorded estimates and truth are collected on the way (parsed at once: in a decoding
+    process that runs ahead of the pipeline, their parsing costs the replay no time)."""
+    track: list[tuple[int, Any, Any, bool]] = []
+    truth: list[tuple[int, float, float, float]] = []
 
     def chunks() -> Iterator[Decoded]:
-        for m in lf.messages([*RAW_TOPICS, *kept]):
+        for m in lf.messages([*RAW_TOPICS, ESTIMATE_TOPIC, TRUTH_TOPIC]):
             source = RAW_TOPICS.get(m.topic)
-            if source is None:
-                kept[m.topic].append(m)
-                continue
-            _, pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
-            yield source, m.log_time_ns, m.data, pings, samples
+            if source is not None:
+                _, pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
+                yield source, m.log_time_ns, m.data, pings, samples
+            elif m.topic == ESTIMATE_TOPIC:
+                track.append(_track_row(lf, m))
+            else:
+                truth.append(_truth_row(lf, m))
 
     def finish() -> Finished:
-        return (lf.report, dec.counters, read_track(lf, messages=kept[ESTIMATE_TOPIC]),
-                read_truth(lf, messages=kept[TRUTH_TOPIC]))
+        return lf.report, dec.counters, Track.of(track), _truth_of(truth)
 
     return chunks(), finish
 
