@@ -103,17 +103,16 @@ class ChunkDecoder:
         self.chunks = 0
         self.clamped = 0
 
-    def decode(self, source: Source, t_ns: int, data: bytes
-               ) -> tuple[int, list[Ping], list[Sample]]:
-        """``(event time, pings, samples)`` of one chunk."""
+    def decode(self, source: Source, t_ns: int, data: bytes) -> tuple[list[Ping], list[Sample]]:
+        """``(pings, samples)`` of one chunk."""
         self.chunks += 1
         if self.t_last_ns is not None and t_ns < self.t_last_ns:
             self.clamped += 1
             t_ns = self.t_last_ns
         self.t_last_ns = t_ns
         if source == "sonar":
-            return t_ns, self.sonar.feed(t_ns, data), []
-        return t_ns, [], self.mavlink.feed(t_ns, data)
+            return self.sonar.feed(t_ns, data), []
+        return [], self.mavlink.feed(t_ns, data)
 
     @property
     def counters(self) -> dict[str, Any]:
@@ -156,7 +155,7 @@ class Navigator:
 
     def feed(self, source: Source, t_ns: int, data: bytes) -> Fed:
         """Decode one chunk and run its events through the pipeline."""
-        _, pings, samples = self.decoder.decode(source, t_ns, data)
+        pings, samples = self.decoder.decode(source, t_ns, data)
         return self.feed_events(pings, samples)
 
     def feed_events(self, pings: list[Ping], samples: list[Sample]) -> Fed:

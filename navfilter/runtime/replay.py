@@ -322,7 +322,7 @@ def _decoded_here(lf: LogFile, dec: ChunkDecoder
         for m in lf.messages([*RAW_TOPICS, ESTIMATE_TOPIC, TRUTH_TOPIC]):
             source = RAW_TOPICS.get(m.topic)
             if source is not None:
-                _, pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
+                pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
                 yield source, m.log_time_ns, m.data, pings, samples
             elif m.topic == ESTIMATE_TOPIC:
                 track.append(_track_row(lf, m))
