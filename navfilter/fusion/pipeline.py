@@ -691,7 +691,6 @@ class NavigationPipeline:
         for scan in sectors:
             reports += self._sector(scan, t)
         self._pending += reports
-        self._track.drop_before(t - self._track_ns)
         return self._output(t)
 
     def _imu(self, ev: ImuSample, t: int) -> list[StepOutput]:
@@ -721,7 +720,6 @@ class NavigationPipeline:
             self._acc.hold_values(ax, ay, rate, 0.0, t)
         if reports:
             self._pending += reports
-        self._track.drop_before(t - self._track_ns)
         return self._output(t)
 
     def _unbiased_rate(self, t: int, rate: float) -> float:
@@ -783,6 +781,7 @@ class NavigationPipeline:
         else:
             reports = self._history.step(self.adapter, self._acc.take(t), t, obs)
             self._track.append(t, self._history.entries[-1].pose)  # the pose just recorded
+            self._track.drop_before(t - self._track_ns)
         self._count_reports(reports)
         return reports
 
