@@ -129,8 +129,10 @@ class FilterRun:
     counters: dict[str, int] = field(default_factory=dict)
 
 
-def _on_grid(res: RunResult, grid: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
-    """The latest fixed output at or before each grid time (NaN where there is none)."""
+def _on_grid(res: RunResult, grid: NDArray[np.int64]
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """The latest fixed output at or before each grid time: ``(x, P, t_ns)`` with the output's own
+    time (NaN state where there is none; ``t_ns`` is then the grid time)."""
     ok = res.fixed
     t = res.t_ns[ok]
     x, P = res.x[ok], res.P[ok]
@@ -138,19 +140,23 @@ def _on_grid(res: RunResult, grid: NDArray[np.int64]) -> tuple[NDArray[np.float6
     have = idx >= 0
     xs = np.full((len(grid), DIM), np.nan)
     Ps = np.full((len(grid), DIM, DIM), np.nan)
-    xs[have], Ps[have] = x[idx[have]], P[idx[have]]
+    ts = grid.copy()
+    xs[have], Ps[have], ts[have] = x[idx[have]], P[idx[have]], t[idx[have]]
     # An output older than 2 s is stale: the filter stopped reporting a fix.
     stale = np.zeros(len(grid), dtype=bool)
     stale[have] = grid[have] - t[idx[have]] > 2 * NS
     xs[stale] = np.nan
-    return xs, Ps
+    return xs, Ps, ts
 
 
 def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
              bound: tuple[NDArray[np.int64], NDArray[np.float64]]) -> FilterRun:
     grid = np.arange(run.t0_ns + EVAL_STEP_NS, run.t1_ns, EVAL_STEP_NS, dtype=np.int64)
-    truth = np.array([run.truth_xy_yaw(int(t)) for t in grid])
-    xs, Ps = _on_grid(res, grid)
+    xs, Ps, t_out = _on_grid(res, grid)
+    # Each output is compared with the truth at its own time: the particle filter outputs every
+    # 0.25 s, and against the grid time a 0.25 s old output of a vehicle turning at 14°/s is
+    # 3.6° and, at 0.3 m/s, 7.5 cm off by age alone (its covariance does not claim the present).
+    truth = np.array([run.truth_xy_yaw(int(t)) for t in t_out])
     err = horizontal_errors(xs[:, :2], truth[:, :2])
     yaw_err = np.asarray(wrap_angle(xs[:, State.YAW] - truth[:, 2]))
     e3 = np.column_stack([xs[:, :2] - truth[:, :2], yaw_err])
