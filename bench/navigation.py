@@ -9,7 +9,9 @@ scenario and filter it prints, pooled over the seeds:
   (``t ≥ --steady-s``), pooled over the seeds (a few divergent runs dominate it), plus the median
   of the per-run steady RMSE and how many runs reach 0.10 m;
 - mean NEES of the pose ``(x, y, ψ)`` (3 dof) and the share of evaluation times whose average over
-  the seeds lies in the χ² 95 % band for that many seeds (the band is printed);
+  the seeds lies in the χ² 95 % band for that many seeds (the band is printed); each output is
+  compared with the truth at its own time; for the kidnap, as for its steady RMSE, the 25 s after
+  the jump are left out;
 - RMSE / PCRLB: the steady-state RMSE over the bound's RMS position error at the same times
   (:mod:`navfilter.fusion.pcrlb` along the true trajectory, the same sensors);
 - time to first fix (median and worst over the seeds), runs that never fixed, diverged runs
@@ -235,6 +237,9 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
     cnt = finite.sum(axis=0)
     mean_t = np.where(cnt > 0, np.where(finite, V, 0).sum(axis=0) / np.maximum(cnt, 1), np.nan)
     steady_cols = (runs[0].t_ns >= steady_s * NS) & (cnt == n_runs)
+    if name == "kidnap":  # as the RMSE: the unsignalled jump is no test of the covariance
+        tk = runs[0].t_ns
+        steady_cols &= (tk < KIDNAP_AT_S * NS) | (tk >= (KIDNAP_AT_S + 25) * NS)
     inside = float(np.mean((mean_t[steady_cols] >= lo) & (mean_t[steady_cols] <= hi))) if (
         steady_cols.any()) else math.nan
     nees_mean = float(np.mean(V[:, steady_cols])) if steady_cols.any() else math.nan
