@@ -255,6 +255,67 @@ def test_kidnap_is_recovered_by_injection(l_field: LikelihoodField) -> None:
     assert pose_error(pf, kidnapped)[1] < math.radians(1.0)
 
 
+@pytest.mark.parametrize("trim, injects", [(0.0, True), (0.3, False)])
+def test_a_sector_with_short_echoes_is_no_kidnap(rect_field: LikelihoodField, trim: float,
+                                                 injects: bool) -> None:
+    """A converged cloud, then sectors of 10 echoes of which 3 are 0.6 m short (clutter, a
+    near-wall return): the plain per-point likelihood drops as after a kidnap and injects; the
+    trimmed statistic (best 70 % of the points) does not. A real kidnap still injects."""
+    truth = np.array([13.0, 2.5, math.radians(20.0)])
+    P = np.diag([0.03, 0.03, 0.005, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
+    pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(31), rect_field,
+                           belief=Belief(0, np.r_[truth, np.zeros(6)], P), recovery_trim=trim)
+    rng = np.random.default_rng(32)
+
+    def sector(pose: np.ndarray, short: int) -> np.ndarray:
+        b = np.linspace(-0.8, -0.5, 10) + rng.normal(0, 0.01, 10)  # towards the y = 0 wall
+        r, _, _ = RECT.raycast(pose[:2], b + pose[2], 15.0)
+        r = r + 0.02 * rng.standard_normal(10)
+        r[:short] -= 0.6
+        return np.c_[r * np.cos(b), r * np.sin(b)]
+
+    for _ in range(20):
+        t = pf.t_ns + HALF_S_NS
+        pf.predict(MotionInput.zero(), t)
+        assert pf.update_echoes(sector(truth, 0), t).accepted
+    assert pf.counters["injections"] == 0
+    for _ in range(3):
+        t = pf.t_ns + HALF_S_NS
+        pf.predict(MotionInput.zero(), t)
+        pf.update_echoes(sector(truth, 3), t)
+    assert (pf.counters["injections"] > 0 or pf._pending_injection > 0) == injects
+    if not injects:
+        for _ in range(3):  # all echoes from 1 m further along y: everything is off
+            t = pf.t_ns + HALF_S_NS
+            pf.predict(MotionInput.zero(), t)
+            pf.update_echoes(sector(truth + np.array([0.0, 1.0, 0.0]), 0), t)
+        assert pf.counters["injections"] > 0 or pf._pending_injection > 0
+
+
+def test_implausible_particles_are_replaced_or_clipped() -> None:
+    """Particles beyond the speed or accelerometer-bias bounds are replaced by plausible ones
+    after a predict (counted); when none is plausible the cloud is clipped to the bounds."""
+    x0 = np.zeros(DIM)
+    P = np.diag([0.1, 0.1, 0.01, 0.05, 0.05, 0.01, 0.01, 0.01, 0.1]) ** 2
+    pf = ParticleEstimator(ImuDrivenPlanar(), 500, np.random.default_rng(41),
+                           belief=Belief(0, x0, P), max_particle_speed_mps=1.0,
+                           max_accel_bias_mps2=0.1)
+    x = pf.particles
+    x[:10, State.VX] = 5.0
+    x[10:20, State.BAY] = -0.5
+    pf.set_particles(x)
+    assert pf.propagate(MotionInput.zero(), HALF_S_NS)
+    y = pf.particles
+    assert pf.counters["implausible_particles"] == 20
+    assert np.all(np.hypot(y[:, State.VX], y[:, State.VY]) <= 1.0)
+    assert np.all(np.abs(y[:, [State.BAX, State.BAY]]) <= 0.1)
+    x = pf.particles
+    x[:, State.VX] = 3.0
+    pf.set_particles(x)
+    assert pf.propagate(MotionInput.zero(), 2 * HALF_S_NS)
+    assert np.allclose(np.hypot(pf.particles[:, State.VX], pf.particles[:, State.VY]), 1.0)
+
+
 def test_tracks_a_turning_vehicle_with_an_honest_covariance(rect_field: LikelihoodField) -> None:
     """A circle of 1.5 m radius at 0.3 m/s (11.5°/s) near the x = 25 wall, IMU at 25 Hz with
     noise, echoes every 0.5 s. While the wall is beyond the 5 m range x is unobservable: the

@@ -90,7 +90,13 @@ carries, unlike AMCL's fixed beam count). Two averages follow it::
 
     w_slow += α_slow (w_avg − w_slow),   w_fast += α_fast (w_avg − w_fast)
 
-and a fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
+where, for the averages only, ``w_avg`` is made robust to echoes the map cannot explain
+(``recovery_trim``): the mean over particles drawn by weight of ``exp(mean of the best
+(1 − recovery_trim) share of the per-point log-densities)``. A kidnap misplaces nearly every
+echo, clutter or a short echo off a near wall a few; with the plain mean, a sector with 3 of 10
+such echoes made a converged cloud look lost once per turn and the injected particles, fitting
+the one wall in view, spread it metres along that wall (measured on the kidnap scenario).
+A fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
 (when above ``min_injection_fraction``) is replaced by poses drawn uniformly over the pool
 (``PoolMap.contains``) with the yaw from the heading prior when one is set
 (:meth:`ParticleEstimator.set_heading_prior`, dead-reckoned by ``ψ̇ Δt`` in every predict), else
@@ -104,6 +110,13 @@ so the injected particles cannot sustain their own injection. Unlike AMCL the av
 zeroed after an injection (that would forget the "localised" level right after a kidnap), the
 injection is capped per update, and it happens whenever due, not only when the ESS triggers a
 resampling (after a kidnap every particle is equally wrong, so the ESS stays high).
+
+Plausible states
+----------------
+After every predict, particles faster than ``max_particle_speed_mps`` (2 m/s) or with an
+accelerometer bias beyond ``max_accel_bias_mps2`` (0.2 m/s²) are replaced by copies of plausible
+ones (``implausible_particles``; clipped when none is plausible): a cloud that had picked a
+wrong bias during global localisation otherwise ran off at that bias's acceleration.
 
 Global localisation
 -------------------
@@ -144,7 +157,7 @@ _COUNTERS = (
     "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
     "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
     "echo_updates", "echo_rejected", "rejected_points", "rejected_particles", "resamples",
-    "injections", "injected_particles", "stages",
+    "injections", "injected_particles", "stages", "implausible_particles",
 )
 _COV_FLOOR = 1e-12
 """Diagonal added to the belief's covariance (units² of each state): keeps a collapsed cloud SPD."""
@@ -307,6 +320,11 @@ class ParticleEstimator:
         turns it off.
     stage_roughening
         Kernel width ``h`` of the roughening between progressive stages.
+    recovery_trim, recovery_particles
+        Share of each particle's worst echo points left out of the recovery statistic, and how
+        many particles (drawn by weight) it is evaluated on.
+    max_particle_speed_mps, max_accel_bias_mps2
+        Bounds of the plausible state space (see "Plausible states").
     max_accel_mps2, max_rate_rad_s, max_vz_mps
         Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
         input, as :class:`~navfilter.core.ekf.EkfEstimator` does.
@@ -332,6 +350,10 @@ class ParticleEstimator:
         progressive_ess: float = 0.25,
         max_stages: int = 6,
         stage_roughening: float = 0.5,
+        recovery_trim: float = 0.3,
+        recovery_particles: int = 256,
+        max_particle_speed_mps: float = 2.0,
+        max_accel_bias_mps2: float = 0.2,
         max_accel_mps2: float = 50.0,
         max_rate_rad_s: float = 10.0,
         max_vz_mps: float = 10.0,
@@ -392,6 +414,11 @@ class ParticleEstimator:
         self.max_stages = int(max_stages)
         self.stage_roughening = float(stage_roughening)
         self.max_accel_mps2 = float(max_accel_mps2)
+        if not (max_particle_speed_mps > 0 and max_accel_bias_mps2 > 0):
+            raise ValueError(f"need max_particle_speed_mps > 0 and max_accel_bias_mps2 > 0, got "
+                             f"{max_particle_speed_mps!r}, {max_accel_bias_mps2!r}")
+        self.max_particle_speed_mps = float(max_particle_speed_mps)
+        self.max_accel_bias_mps2 = float(max_accel_bias_mps2)
         self.max_rate_rad_s = float(max_rate_rad_s)
         self.max_vz_mps = float(max_vz_mps)
         self.last_stages = 0
@@ -406,6 +433,11 @@ class ParticleEstimator:
         self.w_fast = 0.0
         self._heading_prior: tuple[float, float] | None = None  # (map yaw, variance)
         self._pending_injection = 0
+        if not (0.0 <= recovery_trim < 1.0) or int(recovery_particles) < 1:
+            raise ValueError(f"need 0 ≤ recovery_trim < 1 and recovery_particles ≥ 1, got "
+                             f"{recovery_trim!r}, {recovery_particles!r}")
+        self.recovery_trim = float(recovery_trim)
+        self.recovery_particles = int(recovery_particles)
         self.echo_quality = math.nan
         """Per-point geometric-mean likelihood of the last echo update under the prior cloud."""
         if belief is not None:
@@ -670,6 +702,7 @@ class ParticleEstimator:
         if not self._keep_finite(x):
             self._counters["numerical"] += 1
             return False
+        self._bound_particles()
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
             # Dead-reckon the yaw prior with the model's ψ' = ψ + ψ̇ Δt and its noise.
@@ -679,6 +712,33 @@ class ParticleEstimator:
         self._counters["predicts"] += 1
         self._changed()
         return True
+
+    def _bound_particles(self) -> None:
+        """Enforce the plausible state space: a particle faster than ``max_particle_speed_mps``
+        or with an accelerometer bias beyond ``max_accel_bias_mps2`` is replaced by a copy of a
+        plausible one drawn by weight (counted in ``implausible_particles``), or, when none is
+        plausible, clipped to the bounds. Without them a cloud that had picked a wrong bias ran
+        off at the bias's acceleration (measured: a still vehicle's cloud at 250 m/s and 670 m
+        outside the pool after 60 s), and injected particles inherited its velocities."""
+        x = self._x
+        speed = np.hypot(x[:, State.VX], x[:, State.VY])
+        bias = np.maximum(np.abs(x[:, State.BAX]), np.abs(x[:, State.BAY]))
+        bad = (speed > self.max_particle_speed_mps) | (bias > self.max_accel_bias_mps2)
+        if not np.any(bad):
+            return
+        n_bad = int(np.count_nonzero(bad))
+        self._counters["implausible_particles"] += n_bad
+        if n_bad < len(x):
+            w = np.where(bad, 0.0, np.exp(self._logw))
+            src = systematic_resample(w, n_bad, self.rng)
+            x[bad] = x[src]
+            self._logw[bad] = self._logw[src]
+            self._logw -= logsumexp(self._logw)
+            return
+        scale = np.minimum(1.0, self.max_particle_speed_mps / np.maximum(speed, 1e-12))
+        x[:, [State.VX, State.VY]] *= scale[:, None]
+        b = self.max_accel_bias_mps2
+        x[:, [State.BAX, State.BAY]] = np.clip(x[:, [State.BAX, State.BAY]], -b, b)
 
     def _keep_finite(self, x: NDArray[np.float64]) -> bool:
         """Install ``x`` as the cloud, replacing unusable rows (non-finite or absurd) by copies of
@@ -781,6 +841,7 @@ class ParticleEstimator:
         w_avg = 0.0
         if np.any(finite):
             w_avg = float(np.exp(logsumexp(self._logw[finite] + per_point[finite])))
+        w_rec = self._trimmed_quality(pts) if self.recovery_trim > 0 else w_avg
         injected = 0
         if self._pending_injection > 0 and self._pool is not None:
             # The injection decided by the previous echo update enters the prior here, so that
@@ -802,10 +863,10 @@ class ParticleEstimator:
                                 empty_y, empty_s, math.nan)
         self.echo_quality = w_avg
         if self.w_slow == 0.0:
-            self.w_slow = self.w_fast = w_avg
+            self.w_slow = self.w_fast = w_rec
         else:
-            self.w_slow += self.alpha_slow * (w_avg - self.w_slow)
-            self.w_fast += self.alpha_fast * (w_avg - self.w_fast)
+            self.w_slow += self.alpha_slow * (w_rec - self.w_slow)
+            self.w_fast += self.alpha_fast * (w_rec - self.w_fast)
         frac = 0.0
         if self.w_slow > 0 and self._pool is not None:
             frac = min(self.max_injection_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
@@ -821,6 +882,25 @@ class ParticleEstimator:
                   f"{f', injected {injected}' if injected else ''}"
                   f"{f', {self._pending_injection} to inject' if self._pending_injection else ''}")
         return UpdateReport(t_ns, "echoes", True, reason, empty_y, empty_s, math.nan)
+
+    def _trimmed_quality(self, pts: NDArray[np.float64]) -> float:
+        """Recovery statistic robust to echoes the map cannot explain: over ``recovery_particles``
+        particles drawn by weight, the mean of ``exp(mean of the best (1 − recovery_trim) share
+        of the per-point log-densities)``. A kidnap misplaces nearly every echo; clutter or a
+        short echo off a near wall misplaces a few, and with the plain mean it made a converged
+        cloud look lost once per sonar turn (measured on the kidnap: injections every turn
+        after recovery, each spreading the cloud metres along the wall then in view)."""
+        assert self.field is not None
+        n = min(self.recovery_particles, len(self._x))
+        idx = systematic_resample(np.exp(self._logw), n, self.rng)
+        pose = self._x[idx, :3]
+        c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+        mx = pose[:, 0:1] + c * pts[None, :, 0] - s * pts[None, :, 1]
+        my = pose[:, 1:2] + s * pts[None, :, 0] + c * pts[None, :, 1]
+        dens = self.field.log_density_at(np.stack([mx, my], axis=-1))  # (n, M)
+        keep = max(1, math.ceil((1.0 - self.recovery_trim) * dens.shape[1]))
+        best = -np.sort(-dens, axis=1)[:, :keep]
+        return float(np.mean(np.exp(np.mean(best, axis=1))))
 
     def _progressive(self, ll: NDArray[np.float64],
                      evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> bool:
