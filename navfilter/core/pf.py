@@ -113,7 +113,7 @@ resampling (after a kidnap every particle is equally wrong, so the ESS stays hig
 
 Plausible states
 ----------------
-After every predict, particles faster than ``max_particle_speed_mps`` (2 m/s) or with an
+After every predict, particles faster than ``max_particle_speed_mps`` (3 m/s) or with an
 accelerometer bias beyond ``max_accel_bias_mps2`` (0.2 m/s²) are replaced by copies of plausible
 ones (``implausible_particles``; clipped when none is plausible): a cloud that had picked a
 wrong bias during global localisation otherwise ran off at that bias's acceleration.
@@ -352,7 +352,7 @@ class ParticleEstimator:
         stage_roughening: float = 0.5,
         recovery_trim: float = 0.3,
         recovery_particles: int = 256,
-        max_particle_speed_mps: float = 2.0,
+        max_particle_speed_mps: float = 3.0,
         max_accel_bias_mps2: float = 0.2,
         max_accel_mps2: float = 50.0,
         max_rate_rad_s: float = 10.0,
