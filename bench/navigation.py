@@ -9,7 +9,9 @@ scenario and filter it prints, pooled over the seeds:
   (``t ≥ --steady-s``), pooled over the seeds (a few divergent runs dominate it), plus the median
   of the per-run steady RMSE and how many runs reach 0.10 m;
 - mean NEES of the pose ``(x, y, ψ)`` (3 dof) and the share of evaluation times whose average over
-  the seeds lies in the χ² 95 % band for that many seeds (the band is printed);
+  the seeds lies in the χ² 95 % band for that many seeds (the band is printed); each output is
+  compared with the truth at its own time; for the kidnap, as for its steady RMSE, the 25 s after
+  the jump are left out;
 - RMSE / PCRLB: the steady-state RMSE over the bound's RMS position error at the same times
   (:mod:`navfilter.fusion.pcrlb` along the true trajectory, the same sensors);
 - time to first fix (median and worst over the seeds), runs that never fixed, diverged runs
@@ -129,8 +131,10 @@ class FilterRun:
     counters: dict[str, int] = field(default_factory=dict)
 
 
-def _on_grid(res: RunResult, grid: NDArray[np.int64]) -> tuple[NDArray[np.float64], ...]:
-    """The latest fixed output at or before each grid time (NaN where there is none)."""
+def _on_grid(res: RunResult, grid: NDArray[np.int64]
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """The latest fixed output at or before each grid time: ``(x, P, t_ns)`` with the output's own
+    time (NaN state where there is none; ``t_ns`` is then the grid time)."""
     ok = res.fixed
     t = res.t_ns[ok]
     x, P = res.x[ok], res.P[ok]
@@ -138,19 +142,23 @@ def _on_grid(res: RunResult, grid: NDArray[np.int64]) -> tuple[NDArray[np.float6
     have = idx >= 0
     xs = np.full((len(grid), DIM), np.nan)
     Ps = np.full((len(grid), DIM, DIM), np.nan)
-    xs[have], Ps[have] = x[idx[have]], P[idx[have]]
+    ts = grid.copy()
+    xs[have], Ps[have], ts[have] = x[idx[have]], P[idx[have]], t[idx[have]]
     # An output older than 2 s is stale: the filter stopped reporting a fix.
     stale = np.zeros(len(grid), dtype=bool)
     stale[have] = grid[have] - t[idx[have]] > 2 * NS
     xs[stale] = np.nan
-    return xs, Ps
+    return xs, Ps, ts
 
 
 def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
              bound: tuple[NDArray[np.int64], NDArray[np.float64]]) -> FilterRun:
     grid = np.arange(run.t0_ns + EVAL_STEP_NS, run.t1_ns, EVAL_STEP_NS, dtype=np.int64)
-    truth = np.array([run.truth_xy_yaw(int(t)) for t in grid])
-    xs, Ps = _on_grid(res, grid)
+    xs, Ps, t_out = _on_grid(res, grid)
+    # Each output is compared with the truth at its own time: the particle filter outputs every
+    # 0.25 s, and against the grid time a 0.25 s old output of a vehicle turning at 14°/s is
+    # 3.6° and, at 0.3 m/s, 7.5 cm off by age alone (its covariance does not claim the present).
+    truth = np.array([run.truth_xy_yaw(int(t)) for t in t_out])
     err = horizontal_errors(xs[:, :2], truth[:, :2])
     yaw_err = np.asarray(wrap_angle(xs[:, State.YAW] - truth[:, 2]))
     e3 = np.column_stack([xs[:, :2] - truth[:, :2], yaw_err])
@@ -229,6 +237,9 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
     cnt = finite.sum(axis=0)
     mean_t = np.where(cnt > 0, np.where(finite, V, 0).sum(axis=0) / np.maximum(cnt, 1), np.nan)
     steady_cols = (runs[0].t_ns >= steady_s * NS) & (cnt == n_runs)
+    if name == "kidnap":  # as the RMSE: the unsignalled jump is no test of the covariance
+        tk = runs[0].t_ns
+        steady_cols &= (tk < KIDNAP_AT_S * NS) | (tk >= (KIDNAP_AT_S + 25) * NS)
     inside = float(np.mean((mean_t[steady_cols] >= lo) & (mean_t[steady_cols] <= hi))) if (
         steady_cols.any()) else math.nan
     nees_mean = float(np.mean(V[:, steady_cols])) if steady_cols.any() else math.nan
