@@ -60,19 +60,19 @@ _COUNTERS = (
 
 
 class _NonlinearEKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear motion ``f`` in ``predict_x``."""
+    """filterpy's EKF whose ``predict_x`` installs the nonlinear ``f(x⁻)`` (computed with ``F``)."""
 
     x: NDArray[np.float64]
     P: NDArray[np.float64]
 
     def __init__(self) -> None:
         super().__init__(dim_x=DIM, dim_z=1)
-        self.motion: ImuDrivenPlanar | None = None
-        self.dt_s = 0.0
+        self.x_next: NDArray[np.float64] | None = None
 
     def predict_x(self, u: Any = 0) -> None:
-        assert self.motion is not None  # set by EkfEstimator before every predict
-        self.x = self.motion.f(self.x, u, self.dt_s)
+        # f(x⁻) was computed with F (EkfEstimator.predict): they share their trigonometry.
+        assert self.x_next is not None
+        self.x, self.x_next = self.x_next, None
 
 
 def _small_spd(A: NDArray[np.float64]) -> bool:
@@ -153,7 +153,6 @@ class EkfEstimator:
         self.max_rate_rad_s = max_rate_rad_s
         self.max_vz_mps = max_vz_mps
         self._kf = _NonlinearEKF()
-        self._kf.motion = motion
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._q_dt = math.nan
         self._q_gap = math.nan
@@ -213,7 +212,7 @@ class EkfEstimator:
         dt = (t_ns - self._t_ns) * 1e-9
         kf = self._kf
         x0, P0 = kf.x, kf.P
-        kf.F = self.motion.F(x0, u, dt)
+        kf.x_next, kf.F = self.motion.f_and_F(x0, u, dt)
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
         if dt != self._q_dt or u.unmeasured_s != self._q_gap or self.motion.Q_DEPENDS_ON_STATE:
             self._q, self._q_dt, self._q_gap = self.motion.Q(x0, u, dt), dt, u.unmeasured_s
@@ -228,7 +227,6 @@ class EkfEstimator:
             else:
                 self._q_min_eig = _min_eig(self._q)
         kf.Q = self._q
-        kf.dt_s = dt
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
             ok = self._accept_step(x0, P0, q_min_eig=self._q_min_eig, wrapped=True)

@@ -236,16 +236,22 @@ class ImuDrivenPlanar:
     @staticmethod
     def _f_one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,
                phi2: float) -> NDArray[np.float64]:
-        """``f`` for one state with Python floats: the EKF's hot path, same equations."""
-        px, py, yaw, vx, vy, hdg, bax, bay, z = x.tolist()
+        """``f`` for one state with Python floats, same equations."""
+        return ImuDrivenPlanar._one(x, u, dt_s, decay, phi1, phi2, jacobian=False)[0]
+
+    @staticmethod
+    def _one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,
+             phi2: float, jacobian: bool) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """``f`` and (if asked) ``F`` of one state, on Python floats: they share ψ_m and a_m."""
+        px, py, yaw, vx, vy, hdg, bax, bay, z = np.asarray(x, dtype=np.float64).tolist()
         r = u.yaw_rate_rad_s
         psi_m = yaw + 0.5 * r * dt_s
         c, s = math.cos(psi_m), math.sin(psi_m)
-        ab = u.accel_body_mps2
-        ex, ey = float(ab[0]) - bax, float(ab[1]) - bay
+        ab0, ab1 = u.accel_body_mps2.tolist()
+        ex, ey = ab0 - bax, ab1 - bay
         amx, amy = c * ex - s * ey, s * ex + c * ey
         pi, tau = math.pi, 2.0 * math.pi
-        return np.array([
+        x_new = np.array([
             px + phi1 * vx + phi2 * amx,
             py + phi1 * vy + phi2 * amy,
             pi - (pi - (yaw + r * dt_s)) % tau,
@@ -256,26 +262,27 @@ class ImuDrivenPlanar:
             bay,
             z + u.vz_mps * dt_s,
         ])
-
-    def F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
-        """Analytic Jacobian ``∂f/∂x`` at ``x`` (``(DIM,)``), shape ``(DIM, DIM)``."""
-        x = np.asarray(x, dtype=np.float64)
-        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
-        psi_m = float(x[_YAW]) + 0.5 * u.yaw_rate_rad_s * dt_s
-        c, s = math.cos(psi_m), math.sin(psi_m)
-        ex = float(u.accel_body_mps2[0] - x[_BAX])
-        ey = float(u.accel_body_mps2[1] - x[_BAY])
-        amx = c * ex - s * ey
-        amy = s * ex + c * ey
+        if not jacobian:
+            return x_new, None
         F = _EYE.copy()
-        # One fancy assignment into the identity (the EKF's hot path), in the order of _F_IDX:
-        # φ₁ I and e^{−cΔt} I on the velocity; J a_m = (−a_my, a_mx) on the yaw column; −φ R(ψ_m)
-        # on the bias columns.
+        # One fancy assignment into the identity, in the order of _F_IDX: φ₁ I and e^{−cΔt} I on
+        # the velocity; J a_m = (−a_my, a_mx) on the yaw column; −φ R(ψ_m) on the bias columns.
         F[_F_IDX] = (phi1, phi1, decay, decay,
                      -phi2 * amy, phi2 * amx, -phi1 * amy, phi1 * amx,
                      -phi2 * c, phi2 * s, -phi2 * s, -phi2 * c,
                      -phi1 * c, phi1 * s, -phi1 * s, -phi1 * c)
-        return F
+        return x_new, F
+
+    def f_and_F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(f(x), ∂f/∂x)`` of one state ``(DIM,)`` in one pass (the EKF's predict)."""
+        x_new, F = self._one(x, u, dt_s, *_phis(self.noise.damping_per_s, dt_s), jacobian=True)
+        assert F is not None
+        return x_new, F
+
+    def F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
+        """Analytic Jacobian ``∂f/∂x`` at ``x`` (``(DIM,)``), shape ``(DIM, DIM)``."""
+        return self.f_and_F(x, u, dt_s)[1]
 
     def Q(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
         """Process noise covariance over a step of ``dt_s`` (module docstring), ``(DIM, DIM)``.

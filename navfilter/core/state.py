@@ -163,9 +163,9 @@ class Belief:
                     P.dtype != np.float64):
                 raise BeliefError("Belief._trusted(copy=False) needs read-only float64 arrays")
             xc, Pc = x, P
-        object.__setattr__(b, "t_ns", int(t_ns))
-        object.__setattr__(b, "x", xc)
-        object.__setattr__(b, "P", Pc)
+        # Straight into the instance dict: what object.__setattr__ does on a frozen dataclass,
+        # at a third of the cost (an estimator makes one of these per step).
+        b.__dict__.update(t_ns=int(t_ns), x=xc, P=Pc)
         return b
 
     # Helpers -------------------------------------------------------------------------------
