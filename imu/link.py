@@ -335,11 +335,10 @@ class MavlinkBytes:
             return _BAD_HEADER, 0, version
         return (_READY if avail >= flen else _WAIT), flen, version
 
-    def _decode(self, i: int, flen: int, version: int) -> dict[str, Any] | None:
+    def _decode(self, i: int, flen: int, version: int, msg_id: int) -> dict[str, Any] | None:
         """The frame at ``buf[i:i+flen]`` as ``to_dict()`` (without the header fields), or None
         when its CRC or payload is bad."""
         buf = self._buf
-        msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
         plain: Any = self._plain.get(msg_id)
         if plain is None:
             cls = self._map[msg_id]
@@ -351,7 +350,7 @@ class MavlinkBytes:
         if plain:
             # pymavlink's own decode of such a message, without building the message object
             # (3x the cost): same CRC, zero-padding of a truncated payload, struct and order.
-            if not self._crc_ok(i, flen, version):
+            if not self._crc_ok(i, flen, version, msg_id):
                 return None
             name, unpacker, fields = plain
             hdr = 10 if version == 2 else 6
@@ -367,12 +366,16 @@ class MavlinkBytes:
             return None
         return m.to_dict()
 
-    def _crc_ok(self, i: int, flen: int, version: int) -> bool:
+    def _msg_id(self, i: int, version: int) -> int:
+        """The message id of the frame (MAVLink ``version``) at ``buf[i]``."""
+        buf = self._buf
+        return buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
+
+    def _crc_ok(self, i: int, flen: int, version: int, msg_id: int) -> bool:
         """The frame's CRC (over header and payload plus the id's CRC_EXTRA), without decoding it."""
         buf = self._buf
         sig = 13 if version == 2 and buf[i + 2] & 0x01 else 0
         end = i + flen - sig - 2
-        msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
         crc = mavlink.x25crc(bytes(buf[i + 1 : end]) + bytes((self._map[msg_id].crc_extra,)))
         return bool(crc.crc == buf[end] | (buf[end + 1] << 8))
 
@@ -390,7 +393,7 @@ class MavlinkBytes:
             if j < 0:
                 return False
             verdict, flen, version = self._probe(j)
-            if verdict == _READY and self._crc_ok(j, flen, version):
+            if verdict == _READY and self._crc_ok(j, flen, version, self._msg_id(j, version)):
                 return True
             j += 1
         return False
@@ -438,13 +441,12 @@ class MavlinkBytes:
                 i += 1
                 continue
             d: dict[str, Any] | None
-            if decode is not None:
-                msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if version == 2 else buf[i + 5]
-                name = self._map[msg_id].msgname
-            if decode is None or name in decode:
-                d = self._decode(i, flen, version)
+            msg_id = self._msg_id(i, version)
+            if decode is None or self._map[msg_id].msgname in decode:
+                d = self._decode(i, flen, version, msg_id)
             else:
-                d = {"mavpackettype": name} if self._crc_ok(i, flen, version) else None
+                d = ({"mavpackettype": self._map[msg_id].msgname}
+                     if self._crc_ok(i, flen, version, msg_id) else None)
             if d is None:
                 c["crc_errors"] += 1
                 self._skip(1)

@@ -214,7 +214,7 @@ class ImuDrivenPlanar:
         decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
         r = u.yaw_rate_rad_s
         if x.ndim == 1:
-            return self._f_one(x, u, dt_s, decay, phi1, phi2)
+            return self._one(x, u, dt_s, decay, phi1, phi2, jacobian=False)[0]
         psi_m = x[..., _YAW] + 0.5 * r * dt_s
         c, s = np.cos(psi_m), np.sin(psi_m)
         ab = u.accel_body_mps2
@@ -232,12 +232,6 @@ class ImuDrivenPlanar:
         out[..., _HDG] = np.pi - np.mod(np.pi - x[..., _HDG], 2.0 * np.pi)
         out[..., _Z] = x[..., _Z] + u.vz_mps * dt_s
         return out
-
-    @staticmethod
-    def _f_one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,
-               phi2: float) -> NDArray[np.float64]:
-        """``f`` for one state with Python floats, same equations."""
-        return ImuDrivenPlanar._one(x, u, dt_s, decay, phi1, phi2, jacobian=False)[0]
 
     @staticmethod
     def _one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,

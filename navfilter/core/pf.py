@@ -729,11 +729,7 @@ class ParticleEstimator:
         n_bad = int(np.count_nonzero(bad))
         self._counters["implausible_particles"] += n_bad
         if n_bad < len(x):
-            w = np.where(bad, 0.0, np.exp(self._logw))
-            src = systematic_resample(w, n_bad, self.rng)
-            x[bad] = x[src]
-            self._logw[bad] = self._logw[src]
-            self._logw -= logsumexp(self._logw)
+            self._replace_rows(x, bad, n_bad)
             return
         scale = np.minimum(1.0, self.max_particle_speed_mps / np.maximum(speed, 1e-12))
         x[:, [State.VX, State.VY]] *= scale[:, None]
@@ -749,13 +745,18 @@ class ParticleEstimator:
             if n_bad == len(x):
                 return False
             self._counters["rejected_particles"] += n_bad
-            w = np.where(good, np.exp(self._logw), 0.0)
-            src = systematic_resample(w, n_bad, self.rng)
-            x[~good] = x[src]
-            self._logw[~good] = self._logw[src]
-            self._logw -= logsumexp(self._logw)
+            self._replace_rows(x, ~good, n_bad)
         self._x = x
         return True
+
+    def _replace_rows(self, x: NDArray[np.float64], bad: NDArray[np.bool_], n_bad: int) -> None:
+        """Replace the ``n_bad`` rows ``bad`` of the cloud ``x`` by copies of the other rows,
+        drawn by weight (systematic), with their log-weights; renormalise."""
+        w = np.where(bad, 0.0, np.exp(self._logw))
+        src = systematic_resample(w, n_bad, self.rng)
+        x[bad] = x[src]
+        self._logw[bad] = self._logw[src]
+        self._logw -= logsumexp(self._logw)
 
     # Updates -------------------------------------------------------------------------------
 

@@ -103,7 +103,7 @@ from navfilter.core.association import (
 from navfilter.core.ekf import EkfEstimator
 from navfilter.core.gating import chi2_gate
 from navfilter.core.initialisation import InitConfig, InitialisationError, belief_from_fix
-from navfilter.core.likelihood import LikelihoodField
+from navfilter.core.likelihood import LikelihoodField, segment_distance_m
 from navfilter.core.measurement import Measurement, UpdateReport, WallLine
 from navfilter.core.motion import (
     ImuDrivenPlanar,
@@ -668,7 +668,9 @@ class NavigationPipeline:
                 # No IMU stream: the ATTITUDE rates give the heading rate, no acceleration.
                 rate = (euler_yaw_rate(ev.roll_rad, ev.pitch_rad, ev.pitchspeed_rad_s,
                                        ev.yawspeed_rad_s) if ev.has_rates else 0.0)
-                new_u = self._plausible(MotionInput(np.zeros(2), self._unbiased_rate(t, rate)))
+                rate = self._unbiased_rate(t, rate)
+                if self._plausible(0.0, 0.0, rate):
+                    new_u = MotionInput(np.zeros(2), rate)
             if self._gyro_bias is not None:
                 self._gyro_bias.heading(t, ev.yaw_rad)
             m = self._measurement_of(ev)
@@ -710,11 +712,7 @@ class NavigationPipeline:
         assert att is not None  # started implies an attitude
         rate = self._unbiased_rate(t, euler_yaw_rate(att.roll_rad, att.pitch_rad, gy, gz))
         ax, ay = levelled_accel(fx, fy, fz, att.roll_rad, att.pitch_rad)
-        c = self.config
-        plausible = _finite(ax, ay, rate) and (
-            math.hypot(ax, ay) <= c.max_accel_mps2 and abs(rate) <= c.max_yaw_rate_rad_s)
-        if not plausible:
-            self.counters.absurd_input += 1
+        plausible = self._plausible(ax, ay, rate)
         reports = self._advance(t, [], force=self._echo_mode)
         if plausible:
             self._acc.hold_values(ax, ay, rate, 0.0, t)
@@ -745,20 +743,17 @@ class NavigationPipeline:
         xy = b.x[[State.X, State.Y]]
         if bool(c.pool.contains(xy[None, :])[0]):
             return False
-        seg = c.pool.segments_m
-        p0, d = seg[:, 0], seg[:, 1] - seg[:, 0]
-        u = np.clip(np.sum((xy - p0) * d, axis=1) / np.sum(d * d, axis=1), 0.0, 1.0)
-        dist = float(np.min(np.hypot(*(xy - p0 - u[:, None] * d).T)))
-        return dist > c.lost_outside_m
+        return float(segment_distance_m(xy, c.pool.segments_m).min()) > c.lost_outside_m
 
-    def _plausible(self, u: MotionInput) -> MotionInput | None:
+    def _plausible(self, ax_mps2: float, ay_mps2: float, yaw_rate_rad_s: float) -> bool:
+        """A finite input within ``max_accel_mps2`` and ``max_yaw_rate_rad_s``; else counted."""
         c = self.config
-        if not u.finite or float(np.hypot(*u.accel_body_mps2)) > c.max_accel_mps2 or (
-            abs(u.yaw_rate_rad_s) > c.max_yaw_rate_rad_s
-        ):
-            self.counters.absurd_input += 1
-            return None
-        return u
+        if _finite(ax_mps2, ay_mps2, yaw_rate_rad_s) and (
+                math.hypot(ax_mps2, ay_mps2) <= c.max_accel_mps2
+                and abs(yaw_rate_rad_s) <= c.max_yaw_rate_rad_s):
+            return True
+        self.counters.absurd_input += 1
+        return False
 
     def _advance(self, t: int, obs: list[Any], force: bool = False) -> list[UpdateReport]:
         """Predict to ``t`` and apply ``obs`` there, recording a history entry when due."""

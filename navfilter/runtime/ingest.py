@@ -76,7 +76,6 @@ class MavlinkIngest:
         self.decoder = MavlinkDecoder(DecoderConfig(
             surface_pressure_hpa=surface_pressure_hpa, water_density_kg_m3=water_density_kg_m3,
             accept=frozenset(accept)))
-        self.accept = frozenset(accept)
         self.from_others = 0
         self.ignored = 0
         self.samples = 0
@@ -84,7 +83,7 @@ class MavlinkIngest:
     def feed(self, t_ns: int, data: bytes) -> list[Sample]:
         out: list[Sample] = []
         # Only the used streams are decoded (pymavlink's decode is most of the parsing cost).
-        for msg in self.frames.feed_selected(data, self.accept):
+        for msg in self.frames.feed_selected(data, self.decoder.config.accept):
             if msg.get("_srcComponent") != AUTOPILOT_COMPONENT:
                 self.from_others += 1
                 continue

@@ -91,8 +91,7 @@ def build_pipeline(cfg: RunConfig) -> NavigationPipeline:
 
 class ChunkDecoder:
     """Chunks → events: the time stamps made non-decreasing (module docstring), then the link's
-    decoder. Deterministic, and independent of the pipeline: replay may run it in another
-    process (:mod:`navfilter.runtime.replay`)."""
+    decoder. Deterministic, and independent of the pipeline."""
 
     def __init__(self, cfg: RunConfig) -> None:
         self.sonar = SonarIngest()

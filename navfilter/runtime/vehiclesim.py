@@ -61,6 +61,7 @@ from numpy.typing import NDArray
 
 from imu.decode import AttitudeSample, DepthSample, ImuSample
 from imu.sim import ImuSimConfig, Kinematics, simulate_imu
+from navfilter.core.likelihood import segment_distance_m
 from sonar.geometry import GRAD_PER_TURN, SonarMount
 from sonar.ping import Ping
 from sonar.poolmap import PoolMap
@@ -375,19 +376,9 @@ def clearance_m(pool: PoolMap, traj: Trajectory3, t0_ns: int, t1_ns: int, step_s
     jumps = [j for j in traj.jumps_ns if t0_ns <= j <= t1_ns]
     times = np.unique(np.concatenate([times, np.array(jumps, dtype=np.int64)]))
     xy = np.array([[k.x_m, k.y_m] for k in (traj.kinematics(int(t)) for t in times)])
-    d = _distance_to_segments(xy, pool.segments_m)
+    d = segment_distance_m(xy, pool.segments_m).min(axis=1)
     inside = pool.contains(xy)
     return float(np.min(np.where(inside, d, -d)))
-
-
-def _distance_to_segments(xy: NDArray[np.float64], seg: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Distance of each point (n, 2) to the nearest segment (K, 2, 2: ends × xy)."""
-    p0, p1 = seg[:, 0], seg[:, 1]
-    d = p1 - p0
-    rel = xy[:, None, :] - p0[None, :, :]
-    u = np.clip(np.sum(rel * d, axis=2) / np.sum(d * d, axis=1), 0.0, 1.0)
-    near = p0[None] + u[..., None] * d[None]
-    return np.min(np.linalg.norm(xy[:, None, :] - near, axis=2), axis=1)
 
 
 # ----------------------------------------------------------------------------------------- scenarios
