@@ -2,9 +2,10 @@
 
 The log is a simulated lawnmower (``navfilter simulate-log``, cached under ``out/bench/``): 600 s of
 Ping360 frames and MAVLink bytes. Each filter replays it from the raw bytes (decoding included, no
-new log written) ``--repeats`` times; the median wall time gives the speed. Goals (issue 5): EKF ≥
-300×, PF (5 000 particles) ≥ 30×. A profile of the EKF replay's top functions follows, to show where
-the time goes.
+new log written), in one process and with the decoding in a second process (``decode_process``,
+what ``navfilter replay`` does on two cores or more), the two alternated ``--repeats`` times; the
+medians give the speeds. Goals (issue 5): EKF ≥ 300×, PF (5 000 particles) ≥ 30×. A profile of
+the EKF replay's top functions follows, to show where the time goes.
 
     .venv/bin/python bench/replay_speed.py [--minutes 10] [--repeats 5]
 """
@@ -38,22 +39,33 @@ def main() -> None:
         print(f"wrote {path} in {time.perf_counter() - t:.0f} s")
     cases = {"EKF": {}, f"PF {args.particles}": {("filter", "type"): "pf",
                                                   ("filter", "particles"): args.particles}}
-    print(f"{'filter':<10}{'log s':>8}{'wall s (median)':>18}{'× real time':>14}{'RMSE m':>9}{'p95 m':>8}")
-    speeds = {}
+    print(f"{'filter':<10}{'decoding':>16}{'log s':>8}{'wall s (median)':>18}{'× real time':>14}"
+          f"{'RMSE m':>9}{'p95 m':>8}")
+    speeds: dict[tuple[str, bool], float] = {}
     for name, ov in cases.items():
-        walls = []
+        walls: dict[bool, list[float]] = {False: [], True: []}
+        r = None
         for _ in range(args.repeats if name == "EKF" else 1):
-            t = time.perf_counter()
-            r = replay(path, overrides=ov)
-            walls.append(time.perf_counter() - t)
-        wall = statistics.median(walls)
+            for elsewhere in (False, True):
+                t = time.perf_counter()
+                r = replay(path, overrides=ov, decode_process=elsewhere)
+                walls[elsewhere].append(time.perf_counter() - t)
+        assert r is not None
         acc = Accuracy.of(r.replayed, r.truth, skip_s=10.0) if r.truth is not None else None
-        speeds[name] = r.log_span_s / wall
-        print(f"{name:<10}{r.log_span_s:>8.0f}{wall:>18.2f}{speeds[name]:>14.1f}"
-              f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}")
-    ekf, pf = speeds.values()
-    print(f"EKF/PF speed ratio {ekf / pf:.1f}×; load average {os.getloadavg()[0]:.1f}; goals: EKF ≥ 300× "
-          f"({'met' if ekf >= 300 else 'NOT met'}), PF ≥ 30× ({'met' if pf >= 30 else 'NOT met'})")
+        for elsewhere, w in walls.items():
+            wall = statistics.median(w)
+            speeds[name, elsewhere] = r.log_span_s / wall
+            print(f"{name:<10}{'second process' if elsewhere else 'one process':>16}"
+                  f"{r.log_span_s:>8.0f}{wall:>18.2f}{speeds[name, elsewhere]:>14.1f}"
+                  f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}")
+    # The goals are for `navfilter replay` as it runs here: a second process on 2+ cores.
+    cli = (os.cpu_count() or 1) >= 2
+    ekf = speeds["EKF", cli]
+    pf = speeds[f"PF {args.particles}", cli]
+    print(f"second process / one process: EKF {speeds['EKF', True] / speeds['EKF', False]:.2f}×; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"goals: EKF ≥ 300× ({'met' if ekf >= 300 else 'NOT met'}: {ekf:.0f}×), "
+          f"PF ≥ 30× ({'met' if pf >= 30 else 'NOT met'}: {pf:.0f}×)")
     prof = cProfile.Profile()
     prof.enable()
     replay(path)

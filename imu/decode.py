@@ -139,6 +139,12 @@ class ImuSample:
             a.flags.writeable = False
             object.__setattr__(self, name, a)
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled as floats: half the cost of two arrays (replay's decoding process sends 50 a
+        # second of log, thousands a second of wall time).
+        return (ImuSample, (self.t_ns, tuple(self.accel_mps2.tolist()),
+                            tuple(self.gyro_rad_s.tolist()), self.source))
+
 
 @dataclass(frozen=True)
 class DepthSample:

@@ -139,6 +139,16 @@ def test_imu_sample_shape_checked() -> None:
         ImuSample(0, np.zeros(2), np.zeros(3))
 
 
+def test_imu_sample_pickles_to_the_same_sample() -> None:
+    import pickle
+
+    s = ImuSample(7, (0.1, -0.2, -9.8), (1e-3, 2e-3, -3e-3), source="RAW_IMU")
+    back = pickle.loads(pickle.dumps(s))
+    assert back.t_ns == 7 and back.source == "RAW_IMU"
+    assert np.array_equal(back.accel_mps2, s.accel_mps2) and np.array_equal(back.gyro_rad_s, s.gyro_rad_s)
+    assert not back.accel_mps2.flags.writeable
+
+
 def test_wrap_angle() -> None:
     for a, w in [(math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi, math.pi), (0.5, 0.5),
                  (-7.0, -7.0 + 2 * math.pi)]:

@@ -75,6 +75,39 @@ def test_corrupt_chunk_is_skipped_and_said(sim_log, tmp_path):
     assert "1 of" in r.summary() and r.replayed.n > 0
 
 
+@pytest.mark.parametrize("damage", ["none", "truncated", "corrupt chunk"])
+def test_decoding_in_a_second_process_replays_the_same(sim_log, tmp_path, damage):
+    data = bytearray(sim_log.read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) * 2 // 3]
+    elif damage == "corrupt chunk":
+        data[len(data) // 2] ^= 0xFF
+    log = tmp_path / "in.mcap"
+    log.write_bytes(bytes(data))
+    here = replay(log, log_out=tmp_path / "here.mcap")
+    there = replay(log, log_out=tmp_path / "there.mcap", decode_process=True)
+    assert there.replayed.n > 100
+    for a, b in ((here.replayed, there.replayed), (here.original, there.original)):
+        assert np.array_equal(a.t_ns, b.t_ns) and np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
+    assert np.array_equal(here.truth.xy_m, there.truth.xy_m)
+    assert here.counters == there.counters and here.report == there.report
+    assert here.chunks == there.chunks
+    assert here.summary().splitlines()[1:3] == there.summary().splitlines()[1:3]  # not the wall time
+    # The new logs carry the same raw bytes: each replays to the same estimates again.
+    again = replay(tmp_path / "there.mcap", decode_process=True)
+    assert again.identical() and np.array_equal(again.replayed.x, here.replayed.x)
+
+
+def test_a_decoding_process_that_dies_is_an_error(sim_log, monkeypatch):
+    import os
+
+    import navfilter.runtime.replay as rp
+
+    monkeypatch.setattr(rp, "_decode_worker", lambda *a: os._exit(3))
+    with pytest.raises(ReplayError, match="decoding process died"):
+        replay(sim_log, decode_process=True)
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*NAVFILTER, *args], capture_output=True, text=True, timeout=120)
 

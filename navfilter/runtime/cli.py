@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -119,7 +120,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.report:
         Path(args.report).mkdir(parents=True, exist_ok=True)
     r = replay(args.log, config_path=args.config, overrides=_overrides(args),
-               log_out=None if out == "off" else out, progress=not args.quiet)
+               log_out=None if out == "off" else out, progress=not args.quiet,
+               decode_process=(os.cpu_count() or 1) >= 2)
     print(r.summary())
     if args.report:
         from navfilter.runtime.report import write_report

@@ -8,6 +8,10 @@ config's answer on the same data. The replay writes a new log with its own outpu
 original's ground truth, when there is one) to a temporary name, renamed only once complete:
 nothing half-written is left behind.
 
+Speed: with ``decode_process`` (the CLI's default on a machine with two cores or more) a forked
+process reads the log and decodes the bytes into events while this one runs the pipeline; the
+events, and so the estimates, are the same as when one process does both.
+
 Comparison: against the ground truth (``/truth/pose``, simulated runs) — horizontal RMSE, p95 and
 max of the fixed estimates, for the original run and the replay; else against the original run's
 estimates — how many are identical and by how much the others moved.
@@ -15,12 +19,16 @@ estimates — how many are identical and by how much the others moved.
 
 from __future__ import annotations
 
+import gc
 import math
+import multiprocessing
 import os
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -235,8 +243,10 @@ def read_truth(lf: LogFile) -> Truth | None:
 
 def replay(log_in: str | Path, *, config_path: str | Path | None = None,
            overrides: Mapping[tuple[str, str], Any] | None = None, log_out: str | Path | None = None,
-           progress: bool = False, on_output: Callable[[StepOutput], None] | None = None) -> ReplayResult:
-    """Re-run ``log_in`` (module docstring). ``log_out`` None: write no new log."""
+           progress: bool = False, on_output: Callable[[StepOutput], None] | None = None,
+           decode_process: bool = False) -> ReplayResult:
+    """Re-run ``log_in`` (module docstring). ``log_out`` None: write no new log.
+    ``decode_process``: read and decode the log in a second process (module docstring)."""
     try:
         lf = LogFile.open(log_in)
     except LogError as e:
@@ -268,9 +278,13 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
                         on_features=hooks.features if hooks else None)
         started = time.perf_counter()
         try:
-            chunks_in, finish = _decoded_here(lf, nav.decoder)
-            t0, t1, chunks = _feed(chunks_in, nav, rec, progress)
-            report, decoded, original, truth = finish()
+            with _collector_paused():
+                if decode_process:
+                    chunks_in, finish = _decoded_elsewhere(lf.path, cfg, rec is not None)
+                else:
+                    chunks_in, finish = _decoded_here(lf, nav.decoder)
+                t0, t1, chunks = _feed(chunks_in, nav, rec, progress)
+                report, decoded, original, truth = finish()
             counters = {**decoded, "pipeline": nav.pipeline.counters.as_dict()}
             wall_s = time.perf_counter() - started
             if rec is not None:
@@ -292,8 +306,25 @@ def replay(log_in: str | Path, *, config_path: str | Path | None = None,
                         original, truth, chunks, span, wall_s, counters, tuple(reports))
 
 
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off for the block (and in a process forked inside it).
+
+    A replay allocates millions of short-lived objects and almost no cycles (a 600 s log leaves
+    ~5 800 unreachable objects in all), but each collection walks the pipeline's whole live
+    state: 6 % of a one-process replay, two thirds of unpickling the decoded events. Reference
+    counting frees everything else as before."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 Decoded = tuple[str, int, bytes, list[Ping], list[Sample]]
-"""One raw chunk: source, log time, its bytes, its pings, its samples."""
+"""One raw chunk: source, log time, its bytes (empty when not recorded), its pings, its samples."""
 Finished = tuple[LogReport, dict[str, Any], Track, "Truth | None"]
 """After the last chunk: the reading pass's report, the decoders' counters, the recorded
 estimates and the truth."""
@@ -302,7 +333,8 @@ estimates and the truth."""
 def _decoded_here(lf: LogFile, dec: ChunkDecoder
                   ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
     """The raw chunks decoded in this process, in file order. One pass over the chunks: the
-    recorded estimates and truth are collected on the way."""
+    recorded estimates and truth are collected on the way (parsed at once: in a decoding
+    process that runs ahead of the pipeline, their parsing costs the replay no time)."""
     track: list[tuple[int, Any, Any, bool]] = []
     truth: list[tuple[int, float, float, float]] = []
 
@@ -319,6 +351,71 @@ def _decoded_here(lf: LogFile, dec: ChunkDecoder
 
     def finish() -> Finished:
         return lf.report, dec.counters, Track.of(track), _truth_of(truth)
+
+    return chunks(), finish
+
+
+_BATCH = 500
+"""Chunks per message from the decoding process."""
+
+
+def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connection) -> None:
+    """The decoding process: :func:`_decoded_here`'s chunks sent in batches, then
+    ``("done", *finished)``, or ``("failed", reason)``."""
+    try:
+        with LogFile.open(path) as lf:
+            chunks, finish = _decoded_here(lf, ChunkDecoder(cfg))
+            batch: list[Decoded] = []
+            for c in chunks:
+                batch.append(c if with_bytes else (c[0], c[1], b"", c[3], c[4]))
+                if len(batch) >= _BATCH:
+                    conn.send(batch)
+                    batch = []
+            conn.send(batch)
+            conn.send(("done", *finish()))
+    except BaseException as e:  # noqa: BLE001 - whatever it is, the replay must hear of it
+        conn.send(("failed", f"{type(e).__name__}: {e}"))
+    finally:
+        conn.close()
+
+
+def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
+                       ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
+    """:func:`_decoded_here` run in a forked process while this one runs the pipeline: reading
+    and decoding take a third of a replay, and the events are the same (the decoders do not
+    depend on the pipeline), so the estimates are too."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_decode_worker, args=(path, cfg, with_bytes, send),
+                       name="navfilter-replay-decode", daemon=True)
+    proc.start()
+    send.close()
+    end: list[Any] = []
+
+    def chunks() -> Iterator[Decoded]:
+        try:
+            while True:
+                try:
+                    item = recv.recv()
+                except EOFError:
+                    raise ReplayError(f"{path}: the decoding process died "
+                                      f"(exit code {proc.exitcode})") from None
+                if isinstance(item, list):
+                    yield from item
+                elif item[0] == "done":
+                    end.extend(item[1:])
+                    return
+                else:
+                    raise ReplayError(f"{path}: decoding failed: {item[1]}")
+        finally:
+            recv.close()
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.kill()
+
+    def finish() -> Finished:
+        report, counters, original, truth = end
+        return report, counters, original, truth
 
     return chunks(), finish
 
