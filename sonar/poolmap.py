@@ -150,12 +150,19 @@ class PoolMap:
         """Whether points ``(..., 2)`` lie inside the polygon (even-odd rule)."""
         q = np.asarray(xy_m, dtype=np.float64)
         x, y = q[..., 0, None], q[..., 1, None]
+        a, b, dx, dy = self._edges
+        crosses = (a[:, 1] > y) != (b[:, 1] > y)
+        xi = a[:, 0] + (y - a[:, 1]) * dx / dy
+        return np.asarray(np.count_nonzero(crosses & (x < xi), axis=-1) % 2 == 1)
+
+    @cached_property
+    def _edges(self) -> tuple[NDArray[np.float64], ...]:
+        """The polygon's edges ``a → b`` and their ``dx``, ``dy`` (1 for a level edge, which
+        never crosses), made once: the pipeline asks :meth:`contains` every 0.5 s."""
         a = self.polygon_m
         b = np.roll(a, -1, axis=0)
-        crosses = (a[:, 1] > y) != (b[:, 1] > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xi = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        return np.asarray(np.count_nonzero(crosses & (x < xi), axis=-1) % 2 == 1)
+        dy = b[:, 1] - a[:, 1]
+        return a, b, b[:, 0] - a[:, 0], np.where(dy == 0.0, 1.0, dy)
 
     def raycast(
         self, origin_m: ArrayLike, bearing_rad: ArrayLike, max_range_m: float = np.inf

@@ -163,6 +163,8 @@ class PoseTrack:
 
     _t: list[int] = field(default_factory=list)
     _p: list[NDArray[np.float64]] = field(default_factory=list)
+    # The track as arrays, made on the first ``at`` after a change (a sector asks three times).
+    _arrays: tuple[NDArray[np.int64], NDArray[np.float64]] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self._t)
@@ -171,6 +173,7 @@ class PoseTrack:
         p = np.asarray(pose, dtype=np.float64).reshape(3)
         if self._t and t_ns < self._t[-1]:
             raise ValueError(f"pose at {t_ns} ns is before the last one at {self._t[-1]} ns")
+        self._arrays = None
         if self._t and t_ns == self._t[-1]:
             self._p[-1] = p
             return
@@ -180,25 +183,30 @@ class PoseTrack:
     # bisect on the (sorted) list: converting it to an array per call cost 50 µs per event.
     def truncate_after(self, t_ns: int) -> None:
         i = bisect.bisect_right(self._t, t_ns)
-        del self._t[i:], self._p[i:]
+        if i < len(self._t):
+            del self._t[i:], self._p[i:]
+            self._arrays = None
 
     def drop_before(self, t_ns: int) -> None:
         """Drop poses before ``t_ns``, keeping the last one before it (for interpolation)."""
         i = bisect.bisect_right(self._t, t_ns) - 1
         if i > 0:
             del self._t[:i], self._p[:i]
+            self._arrays = None
 
     def clear(self) -> None:
         self._t.clear()
         self._p.clear()
+        self._arrays = None
 
     def at(self, t_ns: ArrayLike) -> NDArray[np.float64]:
         """Interpolated poses ``(n, 3)`` at ``t_ns``; raises ``ValueError`` when empty."""
         if not self._t:
             raise ValueError("no pose in the track")
         tq = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
-        t = np.asarray(self._t, dtype=np.int64)
-        p = np.stack(self._p)
+        if self._arrays is None:
+            self._arrays = (np.asarray(self._t, dtype=np.int64), np.stack(self._p))
+        t, p = self._arrays
         if len(t) == 1:
             return np.repeat(p, len(tq), axis=0)
         j = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)

@@ -27,9 +27,8 @@ mod 256) and nothing else.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -119,9 +118,9 @@ class ChunkDecoder:
                 "sonar": self.sonar.counters, "mavlink": self.mavlink.counters}
 
 
-@dataclass(frozen=True)
-class Fed:
-    """What one chunk produced: the decoded events and the pipeline's outputs."""
+class Fed(NamedTuple):
+    """What one chunk produced: the decoded events and the pipeline's outputs (a tuple: one is
+    made per chunk, 100 a second of log)."""
 
     pings: tuple[Ping, ...]
     samples: tuple[Sample, ...]
@@ -155,13 +154,16 @@ class Navigator:
     def feed(self, source: Source, t_ns: int, data: bytes) -> Fed:
         """Decode one chunk and run its events through the pipeline."""
         pings, samples = self.decoder.decode(source, t_ns, data)
-        return self.feed_events(pings, samples)
+        return Fed(tuple(pings), tuple(samples), self.feed_events(pings or samples))
 
-    def feed_events(self, pings: list[Ping], samples: list[Sample]) -> Fed:
-        """Run one chunk's decoded events (:meth:`ChunkDecoder.decode`) through the pipeline."""
+    def feed_events(self, events: Sequence[Ping | Sample]) -> tuple[StepOutput, ...]:
+        """Run decoded events (:meth:`ChunkDecoder.decode`; one chunk's, or several chunks' in
+        order) through the pipeline; its outputs. The hooks see the outputs and the features
+        after the last event: replay passes whole batches of chunks only when it records
+        nothing."""
         outputs: list[StepOutput] = []
         step, on_event = self.pipeline.step, self.on_event
-        for ev in pings or samples:
+        for ev in events:
             if isinstance(ev, AttitudeSample):
                 self.attitude = ev
             if on_event is not None:
@@ -182,7 +184,7 @@ class Navigator:
                     x = self.latest.belief.x
                     pose = (float(x[State.X]), float(x[State.Y]), float(x[State.YAW]))
                 self.on_features(t_ref, features, pose)
-        return Fed(tuple(pings), tuple(samples), tuple(outputs))
+        return tuple(outputs)
 
     @property
     def reset_counter(self) -> int:

@@ -323,27 +323,29 @@ def _collector_paused() -> Iterator[None]:
             gc.enable()
 
 
-Decoded = tuple[str, int, bytes, list[Ping], list[Sample]]
-"""One raw chunk: source, log time, its bytes (empty when not recorded), its pings, its samples."""
+Raw = tuple[str, int, bytes]
+"""One raw chunk: source, log time, its bytes (empty when not recorded)."""
+Piece = tuple[list[Raw], Sequence[Ping | Sample]]
+"""Raw chunks in file order and the events they decoded to, in order."""
 Finished = tuple[LogReport, dict[str, Any], Track, "Truth | None"]
 """After the last chunk: the reading pass's report, the decoders' counters, the recorded
 estimates and the truth."""
 
 
 def _decoded_here(lf: LogFile, dec: ChunkDecoder
-                  ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
-    """The raw chunks decoded in this process, in file order. One pass over the chunks: the
-    recorded estimates and truth are collected on the way (parsed at once: in a decoding
-    process that runs ahead of the pipeline, their parsing costs the replay no time)."""
+                  ) -> tuple[Iterator[Piece], Callable[[], Finished]]:
+    """The raw chunks decoded in this process, in file order, one piece each. One pass over the
+    chunks: the recorded estimates and truth are collected on the way (parsed at once: in a
+    decoding process that runs ahead of the pipeline, their parsing costs the replay no time)."""
     track: list[tuple[int, Any, Any, bool]] = []
     truth: list[tuple[int, float, float, float]] = []
 
-    def chunks() -> Iterator[Decoded]:
+    def chunks() -> Iterator[Piece]:
         for m in lf.messages([*RAW_TOPICS, ESTIMATE_TOPIC, TRUTH_TOPIC]):
             source = RAW_TOPICS.get(m.topic)
             if source is not None:
                 pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
-                yield source, m.log_time_ns, m.data, pings, samples
+                yield [(source, m.log_time_ns, m.data)], pings or samples
             elif m.topic == ESTIMATE_TOPIC:
                 track.append(_track_row(lf, m))
             else:
@@ -360,18 +362,25 @@ _BATCH = 500
 
 
 def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connection) -> None:
-    """The decoding process: :func:`_decoded_here`'s chunks sent in batches, then
-    ``("done", *finished)``, or ``("failed", reason)``."""
+    """The decoding process: :func:`_decoded_here`'s pieces sent in batches of ``_BATCH``
+    chunks, then ``("done", *finished)``, or ``("failed", reason)``. Without the bytes (nothing
+    recorded) a batch is one piece: its events go to the pipeline in one call."""
     try:
         with LogFile.open(path) as lf:
-            chunks, finish = _decoded_here(lf, ChunkDecoder(cfg))
-            batch: list[Decoded] = []
-            for c in chunks:
-                batch.append(c if with_bytes else (c[0], c[1], b"", c[3], c[4]))
-                if len(batch) >= _BATCH:
-                    conn.send(batch)
-                    batch = []
-            conn.send(batch)
+            pieces, finish = _decoded_here(lf, ChunkDecoder(cfg))
+            batch: list[Piece] = []
+            raws: list[Raw] = []
+            events: list[Ping | Sample] = []
+            for (raw,), evs in pieces:
+                if with_bytes:
+                    batch.append(([raw], evs))
+                else:
+                    raws.append((raw[0], raw[1], b""))
+                    events += evs
+                if len(batch) + len(raws) >= _BATCH:
+                    conn.send(batch or [(raws, events)])
+                    batch, raws, events = [], [], []
+            conn.send(batch or [(raws, events)])
             conn.send(("done", *finish()))
     except BaseException as e:  # noqa: BLE001 - whatever it is, the replay must hear of it
         conn.send(("failed", f"{type(e).__name__}: {e}"))
@@ -380,7 +389,7 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
 
 
 def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
-                       ) -> tuple[Iterator[Decoded], Callable[[], Finished]]:
+                       ) -> tuple[Iterator[Piece], Callable[[], Finished]]:
     """:func:`_decoded_here` run in a forked process while this one runs the pipeline: reading
     and decoding take a third of a replay, and the events are the same (the decoders do not
     depend on the pipeline), so the estimates are too."""
@@ -392,7 +401,7 @@ def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
     send.close()
     end: list[Any] = []
 
-    def chunks() -> Iterator[Decoded]:
+    def chunks() -> Iterator[Piece]:
         try:
             while True:
                 try:
@@ -420,9 +429,9 @@ def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
     return chunks(), finish
 
 
-def _feed(chunks: Iterable[Decoded], nav: Navigator, rec: Recorder | None, progress: bool
+def _feed(pieces: Iterable[Piece], nav: Navigator, rec: Recorder | None, progress: bool
           ) -> tuple[int, int, int]:
-    """Run the decoded chunks through ``nav`` (and record their bytes); returns (first, last log
+    """Run the decoded pieces through ``nav`` (and record their bytes); returns (first, last log
     time, chunks)."""
     bar = None
     if progress:
@@ -432,14 +441,15 @@ def _feed(chunks: Iterable[Decoded], nav: Navigator, rec: Recorder | None, progr
                    bar_format="{desc}: {n:.0f} {unit} [{elapsed}, {rate_fmt}]")
     t0 = t1 = shown = 0
     n = 0
-    for source, t, data, pings, samples in chunks:
-        if n == 0:
-            t0 = shown = t
-        if rec is not None:
-            rec.raw(source, t, data)  # type: ignore[arg-type]
-        nav.feed_events(pings, samples)
-        n += 1
-        t1 = max(t1, t)
+    for raws, events in pieces:
+        for source, t, data in raws:
+            if n == 0:
+                t0 = shown = t
+            if rec is not None:
+                rec.raw(source, t, data)  # type: ignore[arg-type]
+            n += 1
+            t1 = max(t1, t)
+        nav.feed_events(events)
         if bar is not None and t1 - shown >= 1_000_000_000:
             bar.update((t1 - shown) / 1e9)
             shown = t1
