@@ -395,6 +395,10 @@ def _finite(*v: float) -> bool:
     return all(map(math.isfinite, v))
 
 
+_EVENT_TYPES = (AttitudeSample, ImuSample, DepthSample, Ping, Measurement)
+"""What :meth:`NavigationPipeline.step` takes."""
+
+
 class _TrackRebuilder:
     """Rewrites the pose track from the entries a history replay re-records (time order)."""
 
@@ -439,6 +443,8 @@ class NavigationPipeline:
         self._attitudes = AttitudeHistory(max(round(c.track_s * NS), 1))
         self._queue: list[tuple[int, int, Any]] = []
         self._window_ns = round(c.reorder_window_s * NS)
+        self._jump_ns = c.max_time_jump_s * NS
+        self._predict_ns = c.predict_period_s * NS  # 0: every event is due
         self._track_ns = round(c.track_s * NS)
         self._seq = itertools.count()
         self._front_ns: int | None = None
@@ -522,15 +528,16 @@ class NavigationPipeline:
         """Take one event; returns the outputs of the events it released (time order)."""
         self.counters.events += 1
         t = getattr(event, "t_ns", None)
-        if isinstance(t, bool) or not isinstance(t, int | np.integer):
-            self.counters.unknown += 1
-            return []
-        t = int(t)
-        if not isinstance(event, AttitudeSample | ImuSample | DepthSample | Ping | Measurement):
-            self.counters.unknown += 1
-            return []
+        if type(t) is not int or type(event) not in _EVENT_TYPES:  # the common case in two tests
+            if isinstance(t, bool) or not isinstance(t, int | np.integer):
+                self.counters.unknown += 1
+                return []
+            t = int(t)
+            if not isinstance(event, _EVENT_TYPES):
+                self.counters.unknown += 1
+                return []
         c = self.config
-        if self._newest_ns is not None and t - self._newest_ns > c.max_time_jump_s * NS:
+        if self._newest_ns is not None and t - self._newest_ns > self._jump_ns:
             self._jump_run += 1
             if self._jump_run < c.time_jump_accept:
                 self.counters.time_jumps += 1
@@ -757,13 +764,11 @@ class NavigationPipeline:
 
     def _advance(self, t: int, obs: list[Any], force: bool = False) -> list[UpdateReport]:
         """Predict to ``t`` and apply ``obs`` there, recording a history entry when due."""
-        c = self.config
         end = self._history.end_ns
         assert end is not None
         if t < end:  # cannot happen in order; be safe
             return []
-        due = bool(obs) or force or c.predict_period_s == 0 or (
-            t - end >= c.predict_period_s * NS)
+        due = bool(obs) or force or t - end >= self._predict_ns
         if not due:
             self._acc.advance(t)
             return []
