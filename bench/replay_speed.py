@@ -4,8 +4,10 @@ The log is a simulated lawnmower (``navfilter simulate-log``, cached under ``out
 Ping360 frames and MAVLink bytes. Each filter replays it from the raw bytes (decoding included, no
 new log written), in one process and with the decoding in a second process (``decode_process``,
 what ``navfilter replay`` does on two cores or more), the two alternated ``--repeats`` times; the
-medians give the speeds. Goals (issue 5): EKF ≥ 300×, PF (5 000 particles) ≥ 30×. A profile of
-the EKF replay's top functions follows, to show where the time goes.
+medians give the speeds, with the CPU time of this process and of the decoding process (the larger
+sets the pace on two free cores). Goals (issue 5): EKF ≥ 300×, PF (5 000 particles) ≥ 30×, for
+``navfilter replay`` as it runs here. A profile of the EKF replay's top functions follows, to show
+where the time goes.
 
     .venv/bin/python bench/replay_speed.py [--minutes 10] [--repeats 5]
 """
@@ -40,24 +42,32 @@ def main() -> None:
     cases = {"EKF": {}, f"PF {args.particles}": {("filter", "type"): "pf",
                                                   ("filter", "particles"): args.particles}}
     print(f"{'filter':<10}{'decoding':>16}{'log s':>8}{'wall s (median)':>18}{'× real time':>14}"
-          f"{'RMSE m':>9}{'p95 m':>8}")
+          f"{'RMSE m':>9}{'p95 m':>8}{'CPU s':>10}{'CPU s 2nd':>10}")
     speeds: dict[tuple[str, bool], float] = {}
     for name, ov in cases.items():
         walls: dict[bool, list[float]] = {False: [], True: []}
+        cpus: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
         r = None
         for _ in range(args.repeats if name == "EKF" else 1):
             for elsewhere in (False, True):
-                t = time.perf_counter()
+                c0, t = os.times(), time.perf_counter()
                 r = replay(path, overrides=ov, decode_process=elsewhere)
                 walls[elsewhere].append(time.perf_counter() - t)
+                c1 = os.times()
+                cpus[elsewhere].append((c1.user + c1.system - c0.user - c0.system,
+                                        c1.children_user + c1.children_system
+                                        - c0.children_user - c0.children_system))
         assert r is not None
         acc = Accuracy.of(r.replayed, r.truth, skip_s=10.0) if r.truth is not None else None
         for elsewhere, w in walls.items():
             wall = statistics.median(w)
             speeds[name, elsewhere] = r.log_span_s / wall
+            cpu_main = statistics.median(c[0] for c in cpus[elsewhere])
+            cpu_child = statistics.median(c[1] for c in cpus[elsewhere])
             print(f"{name:<10}{'second process' if elsewhere else 'one process':>16}"
                   f"{r.log_span_s:>8.0f}{wall:>18.2f}{speeds[name, elsewhere]:>14.1f}"
-                  f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}")
+                  f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}"
+                  f"{cpu_main:>10.2f}{cpu_child:>10.2f}")
     # The goals are for `navfilter replay` as it runs here: a second process on 2+ cores.
     cli = (os.cpu_count() or 1) >= 2
     ekf = speeds["EKF", cli]
