@@ -326,11 +326,13 @@ class MavlinkDecoder:
     def _convert(self, mtype: str, msg: Mapping[str, Any], t_ns: int) -> Sample:
         if mtype == "ATTITUDE":
             g = msg.get
-            r, p, y, wr, wp, wy = v = (g("roll"), g("pitch"), g("yaw"), g("rollspeed"),
-                                        g("pitchspeed"), g("yawspeed"))
+            v: tuple[Any, ...] = (g("roll"), g("pitch"), g("yaw"), g("rollspeed"),
+                                  g("pitchspeed"), g("yawspeed"))
             # What pymavlink gives: six floats (float32 range: their sum cannot overflow, and
             # it is NaN or infinite when one of them is). Anything else: field by field.
-            if not (all(type(f) is float for f in v) and math.isfinite(r + p + y + wr + wp + wy)):
+            if all(type(f) is float for f in v) and math.isfinite(sum(v)):
+                r, p, y, wr, wp, wy = v
+            else:
                 r, p, y = (_number(msg, k) for k in _ATTITUDE_FIELDS)
                 wr, wp, wy = (_number(msg, k) for k in _RATE_FIELDS)
             return AttitudeSample(t_ns, r, p, wrap_angle_rad(y), wr, wp, wy, source=mtype)
@@ -341,10 +343,13 @@ class MavlinkDecoder:
             # mg → m/s², mrad/s → rad/s on floats: the sample makes its arrays once.
             k = 1e-3 * STANDARD_GRAVITY_MPS2
             g = msg.get
-            v = (g("xacc"), g("yacc"), g("zacc"), g("xgyro"), g("ygyro"), g("zgyro"))
-            if all(type(f) is int for f in v):  # pymavlink's int16 fields: always finite
-                acc = (v[0] * k, v[1] * k, v[2] * k)
-                gyro = (v[3] * 1e-3, v[4] * 1e-3, v[5] * 1e-3)
+            w: tuple[Any, ...] = (g("xacc"), g("yacc"), g("zacc"), g("xgyro"), g("ygyro"),
+                                  g("zgyro"))
+            acc: tuple[float, ...]
+            gyro: tuple[float, ...]
+            if all(type(f) is int for f in w):  # pymavlink's int16 fields: always finite
+                acc = (w[0] * k, w[1] * k, w[2] * k)
+                gyro = (w[3] * 1e-3, w[4] * 1e-3, w[5] * 1e-3)
             else:
                 acc = tuple(_number(msg, f) * k for f in _ACC_FIELDS)
                 gyro = tuple(_number(msg, f) * 1e-3 for f in _GYRO_FIELDS)
