@@ -254,7 +254,7 @@ class EkfEstimator:
         bad = ""
         if z.shape != (k,) or R.shape != (k, k):
             bad = f"shape: z {z.shape}, R {R.shape}, model needs ({k},)"
-        elif not math.isfinite(float(z.sum()) + float(R.sum())):  # one test for NaN and inf
+        elif not math.isfinite(sum(z.tolist()) + sum(R.ravel().tolist())):  # NaN and inf alike
             bad = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
         elif not _small_spd(R):
             bad = f"R is not symmetric positive definite: {R.tolist()}"
