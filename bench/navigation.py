@@ -348,7 +348,9 @@ def main(argv: list[str] | None = None) -> None:
         for f in FILTERS:
             summarise(name, f, results[name][f], args.steady_s)
     print()
-    print(f"EKF predict+update steps/s: {ekf_steps_per_s():,.0f}")
+    rates = sorted(ekf_steps_per_s() for _ in range(5))
+    print(f"EKF predict+update steps/s: {statistics.median(rates):,.0f} (median of 5 runs of "
+          f"20 000; {rates[0]:,.0f}–{rates[-1]:,.0f})")
     for n in (2000, 10000):
         up, pr = pf_update_ms(n)
         print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms, predict {pr:.2f} ms")
