@@ -26,7 +26,8 @@ per-beam echoes of 20-grad sectors.
 
 Then the speeds: EKF predict+update steps per second, particle-filter update time at 2 000 and
 10 000 particles, and the whole pipeline on the simulated lawnmower with 5 000 particles as a
-multiple of real time (taken from the runs above).
+multiple of real time: as the Monte Carlo's workers ran it (they share the cores and caches) and
+alone in this process afterwards (lawnmower seed 0, median of 3).
 
     .venv/bin/python bench/navigation.py --seeds 20 --workers 2
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
@@ -359,8 +360,21 @@ def main(argv: list[str] | None = None) -> None:
         rt = statistics.mean(r.runtime_s for r in pf_runs)
         rt_ekf = statistics.mean(r.runtime_s for r in results["lawnmower"]["EKF"])
         dur = pf_runs[0].duration_s
-        print(f"whole pipeline, lawnmower, PF 5000 particles: {dur / rt:.0f}× real time "
-              f"({rt:.2f} s per {dur:.0f} s run); EKF {dur / rt_ekf:.0f}×")
+        print(f"whole pipeline, lawnmower, in the Monte Carlo's {args.workers} worker(s): PF 5000 "
+              f"particles {dur / rt:.0f}× real time ({rt:.2f} s per {dur:.0f} s run); EKF "
+              f"{dur / rt_ekf:.0f}×")
+        # Alone: the workers share the machine's cores (and caches) with each other.
+        run = simulate_run("lawnmower", 0, duration_s=args.duration_s)
+        for label, make in (("PF 5000 particles", pf_pipeline), ("EKF", ekf_pipeline)):
+            walls = []
+            for _ in range(3):
+                pl = make(run)
+                t0 = time.perf_counter()
+                pl.run(run.events)
+                walls.append(time.perf_counter() - t0)
+            wall = statistics.median(walls)
+            print(f"whole pipeline, lawnmower seed 0, alone (median of 3): {label} "
+                  f"{(run.t1_ns - run.t0_ns) / NS / wall:.0f}× real time ({wall:.2f} s)")
     print(f"total {time.perf_counter() - t_start:.0f} s")
 
 
