@@ -31,12 +31,18 @@ multiple of real time (taken from the runs above).
     .venv/bin/python bench/navigation.py --seeds 20 --workers 2
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
 
-The motion-model noise below is a tuning of :class:`navfilter.core.motion.ImuMotionNoise` for
-the simulated autopilot (``imu.sim`` defaults): the pipeline removes the gyro's heading-rate bias
-(:mod:`navfilter.fusion.gyrobias`, fitted against the compass), so the heading noise is the gyro's
-white noise (0.15 °/s per sample) doubled for what is left of the bias; the velocity damping is
-off (the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag);
-the accelerometer-bias walk is small (the simulated bias is constant).
+The EKF's motion-model noise below is :class:`navfilter.core.motion.ImuMotionNoise` derived from
+the simulated autopilot (``imu.sim`` defaults): the accelerometer's white noise (0.03 m/s² per
+50 Hz sample); a velocity walk for the one unmodelled acceleration the simulator has, the attitude
+error leaking gravity into the levelled horizontal (``g σ_tilt`` = 9.81 · 0.1° = 0.017 m/s² white
+at the 25 Hz attitude rate: density ``(g σ_tilt)² T_att``, so ``g σ_tilt √T_att`` = 0.0034 m/s/√s);
+the gyro's white noise (0.15 °/s per sample: the pipeline removes the gyro's heading-rate bias,
+:mod:`navfilter.fusion.gyrobias`, and the yaw errors show no residual of it); no velocity damping
+(the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag); a
+small accelerometer-bias walk (the simulated bias is constant). The compass noise is the simulated
+attitude yaw's (0.3°, white; the pipeline's default 0.5° allows for a real autopilot's filtered
+yaw). The PCRLB keeps the noise the bench used before these were derived (``BOUND_*``), so that
+RMSE / PCRLB stays comparable between versions.
 """
 
 from __future__ import annotations
@@ -75,29 +81,46 @@ BOUND_WALL_SIGMA_M = 0.015
 yardstick (the pipeline's own floor, ``PipelineConfig.wall_sigma_m``, is a tuning and may be larger)."""
 BOUND_MIN_POINTS = 7
 """A wall counts in the bound when this many beams hit it first (the extractor's ``min_inliers``)."""
+BOUND_WALL_SIGMA_RAD = math.radians(0.8)
+"""The PCRLB's wall-angle floor, kept as the yardstick (``PipelineConfig.wall_sigma_rad`` until the
+along-wall floor ``wall_end_sigma_m`` took over most of it)."""
+BOUND_COMPASS_SIGMA_RAD = math.radians(0.5)
+"""The PCRLB's compass noise, kept as the yardstick (the pipeline's default)."""
+SIM_COMPASS_SIGMA_RAD = math.radians(0.3)
+"""The simulated attitude yaw's white noise (``imu.sim.ImuSimConfig.attitude_yaw_noise_rad``)."""
+_G_SIGMA_TILT = 9.80665 * math.radians(0.1)
+"""Gravity leaked into the levelled horizontal by the simulated roll/pitch noise (m/s², white)."""
 
 
 def motion_noise() -> ImuMotionNoise:
     """The motion model's noise for the simulated autopilot (module docstring)."""
+    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(0.15), accel_bias_walk=2e-4,
+                          velocity_walk_mps_sqrt_s=_G_SIGMA_TILT * math.sqrt(1.0 / 25.0),
+                          damping_per_s=0.0)
+
+
+def bound_motion_noise() -> ImuMotionNoise:
+    """The PCRLB's process noise: the bench's tuning before it was derived (kept as the yardstick)."""
     return ImuMotionNoise(gyro_sigma_rad_s=math.radians(0.3), accel_bias_walk=2e-4,
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
 
 
 def pf_motion_noise() -> ImuMotionNoise:
-    """The particle filter's motion noise: :func:`motion_noise` with the heading noise kept at
-    1 °/s. The process noise is also the cloud's only yaw diversity between scans; at 0.3 °/s the
-    yaw of a still vehicle's cloud collapsed and 2 of 20 static runs were lost (steady RMSE 0.8 and
-    18 m; at 1 °/s 0.06 and 0.12 m), and one rotated-map run reset."""
+    """The particle filter's motion noise: the heading noise kept at 1 °/s and its own velocity walk
+    (0.005 m/s/√s, its tuning before the EKF's noise was derived; not re-derived for the PF). The
+    process noise is also the cloud's only yaw diversity between scans; at 0.3 °/s the yaw of a
+    still vehicle's cloud collapsed and 2 of 20 static runs were lost (steady RMSE 0.8 and 18 m; at
+    1 °/s 0.06 and 0.12 m), and one rotated-map run reset."""
     n = motion_noise()
     return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=n.accel_bias_walk,
-                          velocity_walk_mps_sqrt_s=n.velocity_walk_mps_sqrt_s,
-                          damping_per_s=n.damping_per_s)
+                          velocity_walk_mps_sqrt_s=0.005, damping_per_s=n.damping_per_s)
 
 
 def ekf_pipeline(run: SimulatedRun, sonar: str = "walls") -> NavigationPipeline:
     sc = run.scenario
     cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad,
-                         ekf_sonar=sonar, echo_stride=3, echo_sigma_m=0.06)
+                         ekf_sonar=sonar, echo_stride=3, echo_sigma_m=0.06,
+                         compass_sigma_rad=SIM_COMPASS_SIGMA_RAD)
     return NavigationPipeline.with_ekf(cfg, motion_noise())
 
 
@@ -184,10 +207,10 @@ def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.flo
     sectors = [(s.t_ns, s.angle_grad) for p in run.pings for s in cut.feed(p)]
     sens = TruthSensors(sc.pool, sc.mount, sc.sonar.range_m, sc.map_heading_rad,
                         sc.compass_offset_rad, compass_period_s=cfg.compass_period_s,
-                        compass_sigma_rad=cfg.compass_sigma_rad, wall_sigma_m=BOUND_WALL_SIGMA_M,
-                        wall_sigma_rad=cfg.wall_sigma_rad, min_points=BOUND_MIN_POINTS)
+                        compass_sigma_rad=BOUND_COMPASS_SIGMA_RAD, wall_sigma_m=BOUND_WALL_SIGMA_M,
+                        wall_sigma_rad=BOUND_WALL_SIGMA_RAD, min_points=BOUND_MIN_POINTS)
     b0 = np.diag([4.0, 4.0, 0.01, 0.09, 0.09, 0.01, 0.0025, 0.0025, 4.0])
-    tr = pcrlb_along(b0, ImuDrivenPlanar(motion_noise()),
+    tr = pcrlb_along(b0, ImuDrivenPlanar(bound_motion_noise()),
                      scenario_steps(run.truth, sens, run.t0_ns, run.t1_ns, sectors), run.t0_ns)
     return tr.t_ns, tr.B
 

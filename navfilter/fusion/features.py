@@ -21,9 +21,14 @@ Walls and corners of one de-skewed sector are expressed in the body frame at the
 reference time; they are stamped with that time (:func:`stamp_extraction`, replacing each
 feature's own mean ping time, which no longer describes the frame they are in) and matched to the
 map by :func:`navfilter.core.association.associate` against the belief at that time. Each wall's
-noise is the extractor's covariance of ``(d, α)`` plus a floor ``diag(σ_d², σ_α²)``
-(:func:`inflate_extraction`) for what the line fit does not see: de-skew error, range bias,
-the beam's footprint on a wall that is not perfectly straight.
+noise is the extractor's covariance of ``(d, α)`` plus floors (:func:`inflate_extraction`) for
+what the line fit does not see: de-skew error, range bias, the beam's footprint on a wall that is
+not perfectly straight. The fit's covariance treats the echoes' errors as independent, but the
+range bias depends on the incidence, which changes smoothly along the wall: that part is
+correlated from echo to echo and does not average down with the number of points. Besides a
+constant floor ``diag(σ_d², σ_α²)`` it is modelled as independent normal offsets of σ ``σ_e`` at
+the wall's two end points, which gives the angle a floor ``√2 σ_e / L`` that falls with the
+wall's length ``L``: a short wall close by says less about the heading than a long one.
 
 De-skew and velocity
 --------------------
@@ -111,19 +116,47 @@ def stamp_extraction(ext: Extraction, t_ns: int) -> Extraction:
 
 
 def inflate_extraction(
-    ext: Extraction, wall_sigma_m: float, wall_sigma_rad: float, corner_sigma_m: float
+    ext: Extraction, wall_sigma_m: float, wall_sigma_rad: float, corner_sigma_m: float,
+    wall_end_sigma_m: float = 0.0,
 ) -> Extraction:
-    """Add the noise floors to every wall's ``(d, α)`` and every corner's covariance."""
-    if not all(math.isfinite(v) and v >= 0 for v in (wall_sigma_m, wall_sigma_rad, corner_sigma_m)):
-        raise ValueError(f"noise floors must be finite and ≥ 0, got {wall_sigma_m!r}, "
-                         f"{wall_sigma_rad!r}, {corner_sigma_m!r}")
+    """Add the noise floors to every wall's ``(d, α)`` and every corner's covariance.
+
+    ``wall_end_sigma_m`` is the floor of an error that is correlated along the wall, so that the
+    line fit does not average it down with the number of points (module docstring): two
+    independent normal offsets ``e₁, e₂`` of σ ``wall_end_sigma_m`` at the wall's end points
+    (along-wall coordinates ``s₁, s₂``, ``L = s₁ − s₂``) move the line by::
+
+        δd = (s₁ e₂ − s₂ e₁) / L,    δα = (e₂ − e₁) / L
+
+    so ``σ_α = √2 σ_e / L``: a short wall's angle is worth less than a long one's.
+    """
+    vals = (wall_sigma_m, wall_sigma_rad, corner_sigma_m, wall_end_sigma_m)
+    if not all(math.isfinite(v) and v >= 0 for v in vals):
+        raise ValueError(f"noise floors must be finite and ≥ 0, got {vals!r}")
     add_w = np.diag([wall_sigma_m**2, wall_sigma_rad**2])
     add_c = corner_sigma_m**2 * np.eye(2)
-    walls = tuple(dataclasses.replace(w, cov=np.asarray(w.cov, dtype=np.float64) + add_w)
+    walls = tuple(dataclasses.replace(w, cov=np.asarray(w.cov, dtype=np.float64) + add_w
+                                      + _end_floor(w.normal_rad, w.endpoints_m, wall_end_sigma_m))
                   for w in ext.walls)
     corners = tuple(dataclasses.replace(c, cov=np.asarray(c.cov, dtype=np.float64) + add_c)
                     for c in ext.corners)
     return dataclasses.replace(ext, walls=walls, corners=corners)
+
+
+def _end_floor(normal_rad: float, endpoints_m: NDArray[np.float64], sigma_m: float
+               ) -> NDArray[np.float64]:
+    """Covariance of ``(d, α)`` from independent normal offsets σ at the two end points
+    (:func:`inflate_extraction`); zero when σ is 0 or the wall has no length."""
+    if sigma_m == 0.0:
+        return np.zeros((2, 2))
+    e = np.asarray(endpoints_m, dtype=np.float64).reshape(2, 2)
+    u = np.array([-math.sin(normal_rad), math.cos(normal_rad)])
+    s1, s2 = float(e[0] @ u), float(e[1] @ u)
+    L = s1 - s2
+    if not (math.isfinite(L) and abs(L) > 1e-6):
+        return np.zeros((2, 2))
+    J = np.array([[-s2, s1], [-1.0, 1.0]]) / L
+    return sigma_m**2 * (J @ J.T)
 
 
 _V = [State.VX, State.VY]

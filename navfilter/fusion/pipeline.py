@@ -168,7 +168,8 @@ class PipelineConfig:
     Groups (see the module docstring for how each is used): the map and the sonar's mount and
     extractor settings; sectors and de-skew (``sector_grad``, ``deskew_reference``,
     ``max_incidence_rad``, ``min_refit_points``, the noise floors ``wall_sigma_m``,
-    ``wall_sigma_rad``, ``corner_sigma_m`` added to the extractor's covariances); single-shot fixes
+    ``wall_sigma_rad``, ``corner_sigma_m`` and the along-wall floor ``wall_end_sigma_m`` added to
+    the extractor's covariances); single-shot fixes
     (``fix_window_grad`` of pings, at least ``fix_min_grad``, covariance floors ``fix_sigma_m``,
     ``fix_sigma_rad`` and, before the first fix, the blur of a vehicle moving up to
     ``fix_speed_mps`` during the window); the autopilot measurements (periods, ``σ``,
@@ -198,11 +199,20 @@ class PipelineConfig:
     fix_sigma_rad: float = math.radians(2.0)
     max_incidence_rad: float = math.radians(60.0)
     min_refit_points: int = 7
-    # 3 cm: at 45–60° incidence the 2° beam's near edge makes echoes a few cm short (measured
-    # 5 cm on a wall 1 m away), which the TLS covariance does not see.
+    # What the TLS covariance does not see: the echo range bias depends on the incidence (the 2°
+    # beam's near edge answers first at an oblique wall; on the simulated walls, per echo, about
+    # +1 cm at normal incidence and −2 to −5 cm at 45–60°). Its common part moves the wall:
+    # wall_sigma_m, 3 cm. Its part that varies along the wall is correlated from echo to echo, so
+    # the fit does not average it down with the number of points: it is modelled as independent
+    # normal offsets of σ wall_end_sigma_m at the wall's two ends (2.5 cm: the ends of a wall seen
+    # from 0 to 60° differ by 3–5 cm), so the angle's floor √2 σ / L falls with the wall's length
+    # L (inflate_extraction). Over 6 seeds of the 25 × 7 m lawnmower the true angle error of
+    # walls under 2 m away was 1.2° but 0.2–0.4° beyond 4 m, which one uniform floor (0.8°) could
+    # not describe; wall_sigma_rad, 0.3°, is what is left for a long wall (residual yaw de-skew).
     wall_sigma_m: float = 0.03
-    wall_sigma_rad: float = math.radians(0.8)
+    wall_sigma_rad: float = math.radians(0.3)
     corner_sigma_m: float = 0.03
+    wall_end_sigma_m: float = 0.025
     # Autopilot measurements.
     compass_period_s: float = 0.2
     compass_sigma_rad: float = math.radians(0.5)
@@ -270,7 +280,7 @@ class PipelineConfig:
                 raise ValueError(f"PipelineConfig.{name} must be positive and finite, got {v!r}")
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
-                        "corner_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
+                        "corner_sigma_m", "wall_end_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
                         "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps")
         for name in non_negative:
             v = getattr(self, name)
@@ -1202,7 +1212,7 @@ class NavigationPipeline:
             ext = dataclasses.replace(ext, walls=walls, corners=())
             sens = _Sensitivity(deskew_velocity(deskew, dt_pings, yaw_ref), gs)
         ext = inflate_extraction(stamp_extraction(ext, t_ref), c.wall_sigma_m, c.wall_sigma_rad,
-                                 c.corner_sigma_m)
+                                 c.corner_sigma_m, c.wall_end_sigma_m)
         self.extractions.append((t_ref, ext))
         return ext, echoes, sens
 

@@ -170,6 +170,7 @@ BUILTIN_SPACES: dict[str, tuple[Param, ...]] = {
         Param("wall_normal_velocity_only", "choice", choices=(True, False)),
         _f("wall_sigma_m", 0.003, 0.15),
         _f("wall_sigma_rad", math.radians(0.1), math.radians(5.0)),
+        _f("wall_end_sigma_m", 0.003, 0.15),
         _f("corner_sigma_m", 0.005, 0.3),
         _f("compass_sigma_rad", math.radians(0.05), math.radians(5.0)),
         _f("heading_offset_sigma_rad", math.radians(0.5), math.radians(20.0)),

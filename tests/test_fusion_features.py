@@ -1,0 +1,66 @@
+"""The noise floors that :func:`navfilter.fusion.features.inflate_extraction` adds to walls."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from navfilter.fusion.features import inflate_extraction
+from sonar.features import Extraction, WallFeature
+
+
+def _wall(d: float, a: float, s1: float, s2: float) -> WallFeature:
+    n = np.array([math.cos(a), math.sin(a)])
+    u = np.array([-math.sin(a), math.cos(a)])
+    ends = np.stack([d * n + s1 * u, d * n + s2 * u])
+    return WallFeature(d, a, np.diag([1e-6, 1e-8]), ends, 20)
+
+
+def _line_through(p1: np.ndarray, p2: np.ndarray) -> tuple[float, float]:
+    """``(d, α)`` of the line through two points, normal pointing away from the origin."""
+    u = (p2 - p1) / np.linalg.norm(p2 - p1)
+    n = np.array([u[1], -u[0]])
+    if n @ p1 < 0:
+        n = -n
+    return float(n @ p1), math.atan2(n[1], n[0])
+
+
+def test_end_floor_of_a_centred_wall_is_sigma_over_root2_and_root2_sigma_over_length() -> None:
+    sig, L = 0.025, 4.0
+    ext = Extraction(walls=(_wall(3.0, 0.3, L / 2, -L / 2),))
+    got = inflate_extraction(ext, 0.0, 0.0, 0.0, sig).walls[0].cov - np.diag([1e-6, 1e-8])
+    np.testing.assert_allclose(got, [[sig**2 / 2, 0.0], [0.0, 2 * sig**2 / L**2]], atol=1e-15)
+    # σ_α = √2 · 2.5 cm / 4 m = 0.506°; a 1.5 m wall: 1.35°
+    assert math.degrees(math.sqrt(got[1, 1])) == pytest.approx(0.5064, abs=1e-4)
+
+
+def test_end_floor_equals_the_covariance_of_the_line_through_perturbed_ends() -> None:
+    """Off-centre wall (the d–α correlation): the analytic floor against a Monte Carlo of the
+    line through the two end points, each moved along the normal by N(0, σ²)."""
+    sig = 0.02
+    w = _wall(2.0, -1.1, 5.0, 1.5)  # seen from one side: both ends on the same side of the foot
+    got = inflate_extraction(Extraction(walls=(w,)), 0.0, 0.0, 0.0, sig).walls[0].cov - w.cov
+    rng = np.random.default_rng(3)
+    n = np.array([math.cos(w.normal_rad), math.sin(w.normal_rad)])
+    e = rng.normal(0.0, sig, (20000, 2))
+    z = np.array([_line_through(w.endpoints_m[0] + a * n, w.endpoints_m[1] + b * n) for a, b in e])
+    z[:, 1] = (z[:, 1] - w.normal_rad + math.pi) % (2 * math.pi) - math.pi
+    mc = np.cov(z.T)
+    np.testing.assert_allclose(got, mc, rtol=0.05, atol=1e-7)
+    # ρ(d, α) = (s₁ + s₂) / √(2 (s₁² + s₂²)) = 6.5 / √54.5
+    assert got[0, 1] / math.sqrt(got[0, 0] * got[1, 1]) == pytest.approx(0.88047, abs=1e-5)
+
+
+def test_floors_add_up_and_are_validated() -> None:
+    w = _wall(3.0, 0.0, 2.0, -2.0)
+    got = inflate_extraction(Extraction(walls=(w,)), 0.03, math.radians(0.3), 0.0, 0.0)
+    np.testing.assert_allclose(got.walls[0].cov - w.cov,
+                               np.diag([0.03**2, math.radians(0.3) ** 2]), atol=1e-15)
+    # a wall without length gets no along-wall floor (no division by zero)
+    dot = _wall(3.0, 0.0, 1.0, 1.0)
+    np.testing.assert_array_equal(
+        inflate_extraction(Extraction(walls=(dot,)), 0.0, 0.0, 0.0, 0.02).walls[0].cov, dot.cov)
+    with pytest.raises(ValueError, match="noise floors"):
+        inflate_extraction(Extraction(walls=(w,)), 0.0, 0.0, 0.0, -0.01)
