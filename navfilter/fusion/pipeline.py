@@ -204,15 +204,17 @@ class PipelineConfig:
     # +1 cm at normal incidence and −2 to −5 cm at 45–60°). Its common part moves the wall:
     # wall_sigma_m, 3 cm. Its part that varies along the wall is correlated from echo to echo, so
     # the fit does not average it down with the number of points: it is modelled as independent
-    # normal offsets of σ wall_end_sigma_m at the wall's two ends (2.5 cm: the ends of a wall seen
-    # from 0 to 60° differ by 3–5 cm), so the angle's floor √2 σ / L falls with the wall's length
-    # L (inflate_extraction). Over 6 seeds of the 25 × 7 m lawnmower the true angle error of
-    # walls under 2 m away was 1.2° but 0.2–0.4° beyond 4 m, which one uniform floor (0.8°) could
-    # not describe; wall_sigma_rad, 0.3°, is what is left for a long wall (residual yaw de-skew).
+    # normal offsets of σ wall_end_sigma_m at the wall's two ends (2 cm, a difference of 2.8 cm
+    # between the ends: a wall seen from 0 to 60° has 3–5 cm), so the angle's floor √2 σ / L falls
+    # with the wall's length L (inflate_extraction). Over 6 seeds of the 25 × 7 m lawnmower the
+    # true angle error of walls under 2 m away was 1.2° but 0.2–0.4° beyond 4 m, which one uniform
+    # floor (0.8°) could not describe. wall_sigma_rad is what is left for a long wall: 0.5°, not
+    # the 0.2° the long walls show, because right after a moving vehicle's first fix the heading
+    # is still off by degrees and at 0.3° one lawnmower seed in 20 lost itself and reset.
     wall_sigma_m: float = 0.03
-    wall_sigma_rad: float = math.radians(0.3)
+    wall_sigma_rad: float = math.radians(0.5)
     corner_sigma_m: float = 0.03
-    wall_end_sigma_m: float = 0.025
+    wall_end_sigma_m: float = 0.02
     # Autopilot measurements.
     compass_period_s: float = 0.2
     compass_sigma_rad: float = math.radians(0.5)
