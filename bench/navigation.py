@@ -397,7 +397,7 @@ def main(argv: list[str] | None = None) -> None:
                 walls.append(time.perf_counter() - t0)
             wall = statistics.median(walls)
             print(f"whole pipeline, lawnmower seed 0, alone (median of 3): {label} "
-                  f"{(run.t1_ns - run.t0_ns) / NS / wall:.0f}× real time ({wall:.2f} s)")
+                  f"{(run.t1_ns - run.t0_ns) / NS / wall:.1f}× real time ({wall:.2f} s)")
     print(f"total {time.perf_counter() - t_start:.0f} s")
 
 
