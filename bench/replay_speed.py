@@ -23,7 +23,7 @@ import statistics
 import time
 from pathlib import Path
 
-from navfilter.runtime.replay import Accuracy, replay
+from navfilter.runtime.replay import Accuracy, decode_process_pays, replay
 from navfilter.runtime.simlog import write_sim_log
 
 
@@ -69,7 +69,7 @@ def main() -> None:
                   f"{acc.rmse_m if acc else float('nan'):>9.3f}{acc.p95_m if acc else float('nan'):>8.3f}"
                   f"{cpu_main:>10.2f}{cpu_child:>10.2f}")
     # The goals are for `navfilter replay` as it runs here: a second process on 2+ cores.
-    cli = (os.cpu_count() or 1) >= 2
+    cli = decode_process_pays()
     ekf = speeds["EKF", cli]
     pf = speeds[f"PF {args.particles}", cli]
     print(f"second process / one process: EKF {speeds['EKF', True] / speeds['EKF', False]:.2f}×; "

@@ -157,10 +157,11 @@ class PoolMap:
 
     @cached_property
     def _edges(self) -> tuple[NDArray[np.float64], ...]:
-        """The polygon's edges ``a → b`` and their ``dx``, ``dy`` (1 for a level edge, which
-        never crosses), made once: the pipeline asks :meth:`contains` every 0.5 s."""
-        a = self.polygon_m
-        b = np.roll(a, -1, axis=0)
+        """The polygon's edges ``a → b`` (the walls of :attr:`segments_m`) and their ``dx``,
+        ``dy`` (1 for a level edge, which never crosses), made once: the pipeline asks
+        :meth:`contains` every 0.5 s."""
+        walls = self.segments_m[: len(self.polygon_m)]
+        a, b = walls[:, 0], walls[:, 1]
         dy = b[:, 1] - a[:, 1]
         return a, b, b[:, 0] - a[:, 0], np.where(dy == 0.0, 1.0, dy)
 

@@ -540,7 +540,8 @@ class NavigationPipeline:
         """Take one event; returns the outputs of the events it released (time order)."""
         self.counters.events += 1
         t = getattr(event, "t_ns", None)
-        if type(t) is not int or type(event) not in _EVENT_TYPES:  # the common case in two tests
+        # The common case (an int time, an event of exactly one of the types) in two type tests.
+        if type(t) is not int or type(event) not in _EVENT_TYPES:
             if isinstance(t, bool) or not isinstance(t, int | np.integer):
                 self.counters.unknown += 1
                 return []

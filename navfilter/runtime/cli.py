@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import logging
 import math
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -111,7 +110,7 @@ def _overrides(args: argparse.Namespace) -> dict[tuple[str, str], Any]:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from navfilter.runtime.replay import replay
+    from navfilter.runtime.replay import decode_process_pays, replay
 
     out = args.out
     if out is None:
@@ -121,7 +120,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         Path(args.report).mkdir(parents=True, exist_ok=True)
     r = replay(args.log, config_path=args.config, overrides=_overrides(args),
                log_out=None if out == "off" else out, progress=not args.quiet,
-               decode_process=(os.cpu_count() or 1) >= 2)
+               decode_process=decode_process_pays())
     print(r.summary())
     if args.report:
         from navfilter.runtime.report import write_report

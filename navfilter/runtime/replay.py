@@ -47,7 +47,8 @@ from navfilter.runtime.recorder import Recorder
 from navfilter.runtime.runconfig import ConfigError, RunConfig, load_run_config, parse_run_config
 from sonar.ping import Ping
 
-__all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth", "replay"]
+__all__ = ["Accuracy", "ConfigError", "ReplayError", "ReplayResult", "Track", "Truth",
+           "decode_process_pays", "replay"]
 
 RAW_TOPICS = {"/raw/sonar": "sonar", "/raw/mavlink": "mavlink"}
 TRUTH_TOPIC = "/truth/pose"
@@ -241,6 +242,11 @@ def read_truth(lf: LogFile) -> Truth | None:
     return _truth_of([_truth_row(lf, m) for m in lf.messages([TRUTH_TOPIC])])
 
 
+def decode_process_pays() -> bool:
+    """Whether ``navfilter replay`` decodes in a second process here: on two cores or more."""
+    return (os.cpu_count() or 1) >= 2
+
+
 def replay(log_in: str | Path, *, config_path: str | Path | None = None,
            overrides: Mapping[tuple[str, str], Any] | None = None, log_out: str | Path | None = None,
            progress: bool = False, on_output: Callable[[StepOutput], None] | None = None,
@@ -390,9 +396,9 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
 
 def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
                        ) -> tuple[Iterator[Piece], Callable[[], Finished]]:
-    """:func:`_decoded_here` run in a forked process while this one runs the pipeline: reading
-    and decoding take a third of a replay, and the events are the same (the decoders do not
-    depend on the pipeline), so the estimates are too."""
+    """:func:`_decoded_here` run in a forked process while this one runs the pipeline: reading,
+    decoding and parsing the recorded estimates are half of a one-process replay, and the events
+    are the same (the decoders do not depend on the pipeline), so the estimates are too."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_decode_worker, args=(path, cfg, with_bytes, send),
