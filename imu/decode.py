@@ -117,33 +117,48 @@ class ImuSample:
     ----------
     t_ns
         Sample time (ns).
-    accel_mps2
-        Specific force ``f = Rᵀ(a − g)`` (m/s², shape (3,)) in FRD; at rest and level ≈ (0, 0, −9.81).
-    gyro_rad_s
-        Angular rate about FRD x, y, z (rad/s, shape (3,)).
+    accel_frd_mps2
+        Specific force ``f = Rᵀ(a − g)`` (m/s², three floats) in FRD; at rest and level
+        ≈ (0, 0, −9.81). Built from any 3-vector (array, list, tuple).
+    gyro_frd_rad_s
+        Angular rate about FRD x, y, z (rad/s, three floats).
     source
         The MAVLink message type it was decoded from.
+
+    The components are floats, not arrays: the filter reads them as floats at 50 Hz, and a
+    replay's decoding process sends them to the pipeline's (``accel_mps2`` and ``gyro_rad_s``
+    give read-only arrays).
     """
 
     t_ns: int
-    accel_mps2: NDArray[np.float64]
-    gyro_rad_s: NDArray[np.float64]
+    accel_frd_mps2: tuple[float, float, float]
+    gyro_frd_rad_s: tuple[float, float, float]
     source: str = "SCALED_IMU2"
 
     def __post_init__(self) -> None:
-        # Read-only float64 copies: a frozen sample must not change under its consumers.
-        for name in ("accel_mps2", "gyro_rad_s"):
-            a = np.array(getattr(self, name), dtype=np.float64).reshape(-1)
-            if a.shape != (3,):
-                raise ImuDataError(f"ImuSample.{name} must have 3 components, got shape {a.shape}")
-            a.flags.writeable = False
-            object.__setattr__(self, name, a)
+        for name in ("accel_frd_mps2", "gyro_frd_rad_s"):
+            v = getattr(self, name)
+            if not (type(v) is tuple and len(v) == 3 and all(type(f) is float for f in v)):
+                a = np.array(v, dtype=np.float64).reshape(-1)
+                if a.shape != (3,):
+                    raise ImuDataError(f"ImuSample.{name} must have 3 components, got shape {a.shape}")
+                object.__setattr__(self, name, tuple(a.tolist()))
 
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Pickled as floats: half the cost of two arrays (replay's decoding process sends 50 a
-        # second of log, thousands a second of wall time).
-        return (ImuSample, (self.t_ns, tuple(self.accel_mps2.tolist()),
-                            tuple(self.gyro_rad_s.tolist()), self.source))
+    @property
+    def accel_mps2(self) -> NDArray[np.float64]:
+        """:attr:`accel_frd_mps2` as a read-only array, shape (3,)."""
+        return _frozen(self.accel_frd_mps2)
+
+    @property
+    def gyro_rad_s(self) -> NDArray[np.float64]:
+        """:attr:`gyro_frd_rad_s` as a read-only array, shape (3,)."""
+        return _frozen(self.gyro_frd_rad_s)
+
+
+def _frozen(v: tuple[float, float, float]) -> NDArray[np.float64]:
+    a = np.array(v, dtype=np.float64)
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True)

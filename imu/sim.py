@@ -297,7 +297,7 @@ def simulate_imu(
         k = kin(int(t))
         f = specific_force_mps2(k, c.gravity_mps2) + ba + c.accel_noise_mps2 * n_imu[i, :3]
         w = body_rates_rad_s(k) + bg + c.gyro_noise_rad_s * n_imu[i, 3:]
-        out.append((int(t), 1, ImuSample(int(t), f, w, source="SCALED_IMU2")))
+        out.append((int(t), 1, ImuSample(int(t), _xyz(f), _xyz(w), source="SCALED_IMU2")))
     n_dep = rng.normal(0.0, 1.0, t_dep.size)
     for i, t in enumerate(t_dep):
         k = kin(int(t))
@@ -400,7 +400,12 @@ def imu_sample_at(k: Kinematics, t_ns: int, config: ImuSimConfig, noise: NDArray
     bg = np.asarray(c.gyro_bias_rad_s, dtype=np.float64)
     f = specific_force_mps2(k, c.gravity_mps2) + ba + c.accel_noise_mps2 * n[:3]
     w = body_rates_rad_s(k) + bg + c.gyro_noise_rad_s * n[3:]
-    return ImuSample(int(t_ns), f, w, source="SCALED_IMU2")
+    return ImuSample(int(t_ns), _xyz(f), _xyz(w), source="SCALED_IMU2")
+
+
+def _xyz(v: NDArray[np.float64]) -> tuple[float, float, float]:
+    x, y, z = v.tolist()
+    return x, y, z
 
 
 def depth_sample_at(k: Kinematics, t_ns: int, config: ImuSimConfig, noise: float) -> DepthSample:

@@ -717,8 +717,8 @@ class NavigationPipeline:
 
     def _imu(self, ev: ImuSample, t: int) -> list[StepOutput]:
         """:meth:`_process` of an IMU sample, on floats (50 Hz: the hot path)."""
-        fx, fy, fz = ev.accel_mps2.tolist()
-        _, gy, gz = g = ev.gyro_rad_s.tolist()
+        fx, fy, fz = ev.accel_frd_mps2
+        _, gy, gz = g = ev.gyro_frd_rad_s
         if not _finite(fx, fy, fz, *g):
             self.counters.nonfinite += 1
             return []
