@@ -30,7 +30,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -330,9 +330,21 @@ def _collector_paused() -> Iterator[None]:
 
 
 Raw = tuple[str, int, bytes]
-"""One raw chunk: source, log time, its bytes (empty when not recorded)."""
-Piece = tuple[list[Raw], Sequence[Ping | Sample]]
-"""Raw chunks in file order and the events they decoded to, in order."""
+"""One raw chunk: source, log time, its bytes."""
+
+
+class Piece(NamedTuple):
+    """Consecutive chunks and the events they decoded to, in order: the raw chunks themselves
+    when they are recorded again, else only how many there were and their first and latest log
+    times (the decoding process then sends one piece per batch, not a tuple per chunk)."""
+
+    raws: list[Raw]
+    chunks: int
+    t_first_ns: int
+    t_max_ns: int
+    events: Sequence[Ping | Sample]
+
+
 Finished = tuple[LogReport, dict[str, Any], Track, "Truth | None"]
 """After the last chunk: the reading pass's report, the decoders' counters, the recorded
 estimates and the truth."""
@@ -350,8 +362,9 @@ def _decoded_here(lf: LogFile, dec: ChunkDecoder
         for m in lf.messages([*RAW_TOPICS, ESTIMATE_TOPIC, TRUTH_TOPIC]):
             source = RAW_TOPICS.get(m.topic)
             if source is not None:
-                pings, samples = dec.decode(source, m.log_time_ns, m.data)  # type: ignore[arg-type]
-                yield [(source, m.log_time_ns, m.data)], pings or samples
+                t = m.log_time_ns
+                pings, samples = dec.decode(source, t, m.data)  # type: ignore[arg-type]
+                yield Piece([(source, t, m.data)], 1, t, t, pings or samples)
             elif m.topic == ESTIMATE_TOPIC:
                 track.append(_track_row(lf, m))
             else:
@@ -375,18 +388,21 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
         with LogFile.open(path) as lf:
             pieces, finish = _decoded_here(lf, ChunkDecoder(cfg))
             batch: list[Piece] = []
-            raws: list[Raw] = []
             events: list[Ping | Sample] = []
-            for (raw,), evs in pieces:
+            n = t_first = t_max = 0
+            for p in pieces:
                 if with_bytes:
-                    batch.append(([raw], evs))
+                    batch.append(p)
                 else:
-                    raws.append((raw[0], raw[1], b""))
-                    events += evs
-                if len(batch) + len(raws) >= _BATCH:
-                    conn.send(batch or [(raws, events)])
-                    batch, raws, events = [], [], []
-            conn.send(batch or [(raws, events)])
+                    if n == 0:
+                        t_first = p.t_first_ns
+                    n += 1
+                    t_max = max(t_max, p.t_max_ns)
+                    events += p.events
+                if len(batch) + n >= _BATCH:
+                    conn.send(batch or [Piece([], n, t_first, t_max, events)])
+                    batch, events, n = [], [], 0
+            conn.send(batch or [Piece([], n, t_first, t_max, events)])
             conn.send(("done", *finish()))
     except BaseException as e:  # noqa: BLE001 - whatever it is, the replay must hear of it
         conn.send(("failed", f"{type(e).__name__}: {e}"))
@@ -447,15 +463,16 @@ def _feed(pieces: Iterable[Piece], nav: Navigator, rec: Recorder | None, progres
                    bar_format="{desc}: {n:.0f} {unit} [{elapsed}, {rate_fmt}]")
     t0 = t1 = shown = 0
     n = 0
-    for raws, events in pieces:
-        for source, t, data in raws:
+    for p in pieces:
+        if p.chunks:
             if n == 0:
-                t0 = shown = t
-            if rec is not None:
+                t0 = shown = p.t_first_ns
+            n += p.chunks
+            t1 = max(t1, p.t_max_ns)
+        if rec is not None:
+            for source, t, data in p.raws:
                 rec.raw(source, t, data)  # type: ignore[arg-type]
-            n += 1
-            t1 = max(t1, t)
-        nav.feed_events(events)
+        nav.feed_events(p.events)
         if bar is not None and t1 - shown >= 1_000_000_000:
             bar.update((t1 - shown) / 1e9)
             shown = t1
