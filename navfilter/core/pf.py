@@ -427,6 +427,8 @@ class ParticleEstimator:
         self._x = np.zeros((0, DIM))
         self._logw = np.zeros(0)
         self._t_ns = 0
+        self._q_key: tuple[object, float, float] | None = None
+        self._q_cached: tuple[NDArray[np.float64], NDArray[np.float64]] = (np.zeros((DIM, DIM)),) * 2
         self._belief: Belief | None = None
         self._pool: PoolMap | None = field.pool if field is not None else None
         self.w_slow = 0.0
@@ -692,12 +694,21 @@ class ParticleEstimator:
             self._counters["bad_input"] += 1
             return False
         dt = (t_ns - self._t_ns) * 1e-9
-        w = np.exp(self._logw)
-        mean = _wsum(w, self._x)
-        Q = self.motion.Q(mean, u, dt)
-        x = self.motion.f(self._x, u, dt)
+        motion = self.motion
+        if getattr(motion, "Q_DEPENDS_ON_STATE", True):
+            Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
+            L = _sqrt_psd(Q)
+        else:
+            # Q of Δt and the input's gap only: made (with its square root, an eigen-
+            # decomposition) once per distinct step, as the EKF reuses its Q.
+            key = (motion, dt, u.unmeasured_s)
+            if key != self._q_key:
+                Q = motion.Q(self._x[0], u, dt)
+                self._q_key, self._q_cached = key, (Q, _sqrt_psd(Q))
+            Q, L = self._q_cached
+        x = motion.f(self._x, u, dt)
         if np.any(Q):
-            x += _matmul_rows(self.rng.standard_normal(x.shape), _sqrt_psd(Q).T)
+            x += _matmul_rows(self.rng.standard_normal(x.shape), L.T)
         x = wrap_state(x)
         if not self._keep_finite(x):
             self._counters["numerical"] += 1
