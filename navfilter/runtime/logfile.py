@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import orjson
 from mcap.records import Schema
 
 __all__ = ["LogError", "LogFile", "LogMessage", "LogReport"]
@@ -658,7 +659,13 @@ class LogFile:
         if ch.message_encoding != "json":
             raise LogError(f"{self.path}: topic {m.topic} is {ch.message_encoding!r}, not json")
         try:
-            value = json.loads(m.data)
+            try:
+                # orjson parses the recorded estimates' 90 floats 2.5x as fast (the same
+                # doubles: both round correctly); it refuses NaN and Infinity, which Python's
+                # json writes for non-finite values, and integers beyond 64 bits.
+                value = orjson.loads(m.data)
+            except orjson.JSONDecodeError:
+                value = json.loads(m.data)
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise LogError(f"{self.path}: message {m.sequence} on {m.topic} is not valid JSON: {e}") from None
         if not isinstance(value, dict):
