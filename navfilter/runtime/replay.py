@@ -19,6 +19,7 @@ estimates — how many are identical and by how much the others moved.
 
 from __future__ import annotations
 
+import fcntl
 import gc
 import math
 import multiprocessing
@@ -377,7 +378,13 @@ def _decoded_here(lf: LogFile, dec: ChunkDecoder
 
 
 _BATCH = 500
-"""Chunks per message from the decoding process."""
+"""Chunks per message from the decoding process (the first message: ``_FIRST_BATCH``, so that
+the pipeline starts at once)."""
+_FIRST_BATCH = 50
+_PIPE_BYTES = 1 << 20
+"""The pipe's buffer (Linux: ``F_SETPIPE_SZ``, 1 MiB is an unprivileged process's limit): the
+decoding process runs up to seven batches ahead instead of half of one, so a moment off the CPU
+for either process does not stall the other."""
 
 
 def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connection) -> None:
@@ -390,6 +397,7 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
             batch: list[Piece] = []
             events: list[Ping | Sample] = []
             n = t_first = t_max = 0
+            size = _FIRST_BATCH
             for p in pieces:
                 if with_bytes:
                     batch.append(p)
@@ -399,9 +407,9 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
                     n += 1
                     t_max = max(t_max, p.t_max_ns)
                     events += p.events
-                if len(batch) + n >= _BATCH:
+                if len(batch) + n >= size:
                     conn.send(batch or [Piece([], n, t_first, t_max, events)])
-                    batch, events, n = [], [], 0
+                    batch, events, n, size = [], [], 0, _BATCH
             conn.send(batch or [Piece([], n, t_first, t_max, events)])
             conn.send(("done", *finish()))
     except BaseException as e:  # noqa: BLE001 - whatever it is, the replay must hear of it
@@ -417,6 +425,10 @@ def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
     are the same (the decoders do not depend on the pipeline), so the estimates are too."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
+    try:
+        fcntl.fcntl(send.fileno(), fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
+    except (AttributeError, OSError):
+        pass  # not Linux, or a lower limit: the default buffer works, only with more stalls
     proc = ctx.Process(target=_decode_worker, args=(path, cfg, with_bytes, send),
                        name="navfilter-replay-decode", daemon=True)
     proc.start()
