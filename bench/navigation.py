@@ -87,9 +87,6 @@ BOUND_WALL_SIGMA_RAD = math.radians(0.8)
 along-wall floor ``wall_end_sigma_m`` took over most of it)."""
 BOUND_COMPASS_SIGMA_RAD = math.radians(0.5)
 """The PCRLB's compass noise, kept as the yardstick (the pipeline's default)."""
-BOUND_COMPASS_PERIOD_S = 0.2
-"""The PCRLB's compass period, kept as the yardstick: the pipeline's until it took the compass at
-2 Hz (``PipelineConfig.compass_period_s``); a bound on fewer compass samples would be weaker."""
 SIM_COMPASS_SIGMA_RAD = math.radians(0.3)
 """The simulated attitude yaw's white noise (``imu.sim.ImuSimConfig.attitude_yaw_noise_rad``)."""
 _G_SIGMA_TILT = 9.80665 * math.radians(0.1)
@@ -210,7 +207,7 @@ def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.flo
     cut = SectorCutter(cfg.sector_grad, min_pings=3)
     sectors = [(s.t_ns, s.angle_grad) for p in run.pings for s in cut.feed(p)]
     sens = TruthSensors(sc.pool, sc.mount, sc.sonar.range_m, sc.map_heading_rad,
-                        sc.compass_offset_rad, compass_period_s=BOUND_COMPASS_PERIOD_S,
+                        sc.compass_offset_rad, compass_period_s=cfg.compass_period_s,
                         compass_sigma_rad=BOUND_COMPASS_SIGMA_RAD, wall_sigma_m=BOUND_WALL_SIGMA_M,
                         wall_sigma_rad=BOUND_WALL_SIGMA_RAD, min_points=BOUND_MIN_POINTS)
     b0 = np.diag([4.0, 4.0, 0.01, 0.09, 0.09, 0.01, 0.0025, 0.0025, 4.0])

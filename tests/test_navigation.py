@@ -133,11 +133,8 @@ def test_unmapped_wall_and_multipath_ghosts_are_rejected(kind: str) -> None:
     res = make(kind, run, pool=POOL_25X7).run(run.events)
     assert_sane(res)
     rmse, worst, yaw = accuracy(run, res, 15.0)
-    # Measured: EKF 0.223 m / 0.487 m / 0.06°, echo EKF 0.113 m / 0.352 m / 0.23°. The EKF on
-    # seeds 0–5 (RMSE from 15 s, compass every 0.5 s): 0.14, 0.22, 0.09, 0.11, 0.26, 0.20 m, max
-    # 0.17–0.56 m (with the compass every 0.2 s: 0.19, 0.16, 0.12, 0.14, 0.33, 0.21 m, max
-    # 0.24–0.80 m): 15 s beside a false wall scatter by seed, the bound is for all of them.
-    assert rmse < 0.3 and worst < 0.6 and yaw < 0.5, (kind, rmse, worst, yaw)
+    # Measured: EKF 0.162 m / 0.364 m / 0.15°, echo EKF 0.113 m / 0.352 m / 0.23°.
+    assert rmse < 0.2 and worst < 0.45 and yaw < 0.5, (kind, rmse, worst, yaw)
     c = res.counters
     assert c["features_rejected"] + c["updates_rejected"] > 0
     assert all(r.accepted for r in res.reports if r.landmark_id == "compass")

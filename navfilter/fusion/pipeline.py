@@ -215,11 +215,8 @@ class PipelineConfig:
     wall_sigma_rad: float = math.radians(0.5)
     corner_sigma_m: float = 0.03
     wall_end_sigma_m: float = 0.02
-    # Autopilot measurements. The compass is ArduSub's own EKF heading (ATTITUDE, 25 Hz): its
-    # errors are correlated over seconds, so 2 Hz of it carries what 5 Hz did. Over 6 seeds of
-    # each bench scenario, 0.2 → 0.5 s left the steady RMSE and p95 unchanged to the millimetre
-    # (yaw RMSE +0.01°) and took 40 % of the updates out of the EKF replay.
-    compass_period_s: float = 0.5
+    # Autopilot measurements.
+    compass_period_s: float = 0.2
     compass_sigma_rad: float = math.radians(0.5)
     heading_offset_sigma_rad: float = math.radians(5.0)
     depth_period_s: float = 1.0
