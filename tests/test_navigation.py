@@ -288,3 +288,47 @@ def test_time_jump_dropped_then_accepted() -> None:
     assert pl.started and pl.belief() is not None
     b = pl.belief()
     assert b is not None and b.t_ns > hour
+
+
+# ------------------------------------------------------------------------------------------
+# First fix of a moving vehicle: the velocity from the fix window's walls
+# ------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=1)
+def lpool_run_9() -> SimulatedRun:
+    return simulate_run("l-pool", 9, duration_s=45.0)
+
+
+def test_kinematic_first_fix_moving_vehicle_lpool() -> None:
+    """L-pool seed 9: the vehicle is at 0.3 m/s when it first fixes and its dead-reckoned velocity
+    is 0.3–0.4 m/s off. The kinematic fix (the window's walls at their own times, velocity-coupled)
+    gives a velocity within 3σ of the truth 1 s after the fix and the run never resets; the
+    rotation-only fix that keeps the dead-reckoned velocity re-initialised twice here (RMSE from
+    25 s: 1.46 m against 0.12 m)."""
+    run = lpool_run_9()
+    out = {}
+    for motion in ("kinematic", "rotation"):
+        pl = make("ekf", run)
+        pl.config = dataclasses.replace(pl.config, fix_motion=motion)
+        out[motion] = pl.run(run.events)
+    res = out["kinematic"]
+    assert_sane(res)
+    assert res.counters["resets"] == 0
+    rmse, _, yaw = accuracy(run, res, 25.0)
+    assert rmse < 0.25 and yaw < 0.5
+    assert rmse < 0.5 * accuracy(run, out["rotation"], 25.0)[0]
+    i = int(np.argmax(res.fixed))
+    j = int(np.searchsorted(res.t_ns, res.t_ns[i] + NS))
+    k = run.truth.kinematics(int(res.t_ns[j]))
+    dv = res.x[j, [State.VX, State.VY]] - np.array([k.vx_mps, k.vy_mps])
+    sv = np.sqrt(np.diag(res.P[j])[[State.VX, State.VY]])
+    assert np.all(np.abs(dv) < 3.0 * sv), (dv, sv)
+    assert np.all(np.abs(dv) < 0.3)
+
+
+def test_fix_motion_config_checked() -> None:
+    with pytest.raises(ValueError, match="fix_motion"):
+        PipelineConfig(POOL_25X7, fix_motion="translation")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="fix_iterations"):
+        PipelineConfig(POOL_25X7, fix_iterations=-1)

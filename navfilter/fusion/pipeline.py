@@ -251,6 +251,20 @@ class PipelineConfig:
     # The EKF's first fix: a pose update of the dead-reckoned vague belief (keeps velocity, biases
     # and their correlations) instead of a fresh belief that keeps the velocity only.
     first_fix_update: bool = True
+    # How the first fix treats the motion during its window: "rotation" de-skews the rotation
+    # only and keeps the dead-reckoned velocity; "kinematic" also de-skews the accelerations the
+    # IMU measured and applies the window's walls at their own times (velocity-coupled, on the
+    # map walls the fix matched) to the dead-reckoned start, so that the velocity comes from the
+    # walls; it re-de-skews fix_iterations times with that velocity and fixes again, and needs
+    # fix_min_walls map walls (else "rotation"). fix_motion_reinit: also when re-initialising
+    # (20 L-pool seeds: worse, look-alike fixes on the whole window). Not the default yet: on
+    # 20 seeds it takes the L-pool EKF's steady RMSE from 0.213 to 0.068 m and the lawnmower's
+    # from 0.098 to 0.091 m, but the static one from 0.097 to 0.102 m (tests/test_navigation.py's
+    # static run with its noise: 0.13 → 0.32 m).
+    fix_motion: Literal["rotation", "kinematic"] = "rotation"
+    fix_iterations: int = 2
+    fix_min_walls: int = 3
+    fix_motion_reinit: bool = False
     # EKF sonar updates: "walls" (sector walls, velocity-coupled) or "echoes" (each ping's echo
     # on the wall the map predicts, at the ping's own time; every echo_stride-th ping).
     ekf_sonar: Literal["walls", "echoes"] = "walls"
@@ -311,6 +325,9 @@ class PipelineConfig:
         if self.echo_stride < 1 or not (self.echo_sigma_m > 0 and self.echo_gate_m > 0):
             raise ValueError(f"need echo_stride ≥ 1, echo_sigma_m > 0, echo_gate_m > 0; got "
                              f"{self.echo_stride!r}, {self.echo_sigma_m!r}, {self.echo_gate_m!r}")
+        if self.fix_motion not in ("rotation", "kinematic") or self.fix_iterations < 0:
+            raise ValueError(f"need fix_motion 'rotation' or 'kinematic' and fix_iterations ≥ 0, "
+                             f"got {self.fix_motion!r}, {self.fix_iterations!r}")
         if self.time_jump_accept < 1:
             raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
 
@@ -812,6 +829,10 @@ class NavigationPipeline:
 
     def _vague_belief(self, att: AttitudeSample) -> Belief:
         """Pool centre, the compass heading, everything else from the init priors."""
+        return self._vague_belief_at(att.t_ns, att.yaw_rad)
+
+    def _vague_belief_at(self, t_ns: int, compass_yaw_rad: float) -> Belief:
+        """:meth:`_vague_belief` at ``t_ns`` with the compass reading ``compass_yaw_rad``."""
         c = self.config
         lo, hi = c.pool.polygon_m.min(axis=0), c.pool.polygon_m.max(axis=0)
         x = np.zeros(DIM)
@@ -822,7 +843,7 @@ class NavigationPipeline:
             x[[State.X, State.Y]] = c.initial_xy_m
             P[State.X, State.X] = P[State.Y, State.Y] = c.initial_sigma_m**2
         sb, sc = c.heading_offset_sigma_rad, c.compass_sigma_rad
-        x[State.YAW] = float(wrap_angle(att.yaw_rad - c.map_heading_rad))
+        x[State.YAW] = float(wrap_angle(compass_yaw_rad - c.map_heading_rad))
         P[State.YAW, State.YAW] = sb**2 + sc**2
         if c.initial_yaw_rad is not None:
             # The prior's yaw and the compass (through the unknown offset) combined:
@@ -843,7 +864,7 @@ class NavigationPipeline:
             P[State.Z, State.Z] = c.depth_sigma_m**2
         else:
             P[State.Z, State.Z] = c.init.depth_sigma_m**2
-        return Belief(att.t_ns, x, P)
+        return Belief(t_ns, x, P)
 
     def _start(self, att: AttitudeSample) -> None:
         c = self.config
@@ -936,11 +957,16 @@ class NavigationPipeline:
         pings = [p for p in self._pings if since_ns is None or p.t_ns > since_ns]
         if len(pings) < 3 or self._window_grad(pings) < c.fix_min_grad:
             return False
-        if self._lost:
-            # De-skewed by rotation only (the lost filter's velocity is not to be trusted):
-            # keep the window short (fix_min_grad) so that the motion blurs it little.
+        kinematic = (c.fix_motion == "kinematic" and not self.is_pf and c.extractor == "robust"
+                     and (not self._fixed or c.fix_motion_reinit))
+        if self._lost and not kinematic:
+            # De-skewed without the lost filter's velocity (not to be trusted): keep the window
+            # short (fix_min_grad) so that the motion blurs it little. (A kinematic fix models
+            # the motion and wants the walls of the whole window.)
             pings = self._last_grad(pings, c.fix_min_grad)
         self.counters.fix_attempts += 1
+        accel: NDArray[np.float64] | None = None
+        walls_m: list[Measurement] = []
         try:
             scan = Scan.from_pings(pings, "partial")
             # The middle ping: a blur by an unknown motion is then symmetric about the fix.
@@ -949,10 +975,17 @@ class NavigationPipeline:
             if start is None or t_ref < start:
                 t_ref = int(scan.t_ns[-1])
             deskew = self._track.deskew(scan.t_ns, t_ref)
+            dt_s = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
             blind = not self._fixed or self._lost
             if blind:
                 # Before the first fix (or once lost) the velocity is not known (the
-                # accelerometer biases are not): de-skew the rotation only (the gyro is good).
+                # accelerometer biases are not): de-skew the rotation (the gyro is good) and,
+                # "kinematic", the translation the accelerometer measured about the reference
+                # (the track's motion less its least-squares constant velocity); the velocity
+                # itself is then estimated from the walls (_kinematic_fix).
+                if kinematic:
+                    accel = deskew.copy()
+                    accel[:, :2] -= _linear_motion(deskew, dt_s)
                 deskew[:, :2] = 0.0
             compass = self._attitudes.yaw_at(t_ref)
             b_hat, b_sigma = 0.0, c.heading_offset_sigma_rad
@@ -961,7 +994,11 @@ class NavigationPipeline:
                 b_hat, b_sigma = float(bel.x[State.HDG_OFF]), bel.std(State.HDG_OFF)
             yaw_prior = float(wrap_angle(compass - c.map_heading_rad - b_hat))
             yaw_sigma = math.hypot(c.compass_sigma_rad, b_sigma)
-            fix = self._fix_of(scan, deskew, yaw_prior, yaw_sigma)
+            det = detect_scan(scan, c.lines, c.speed_of_sound_m_s) if kinematic else None
+            fix, ext = self._fix_of(scan, deskew, yaw_prior, yaw_sigma, det)
+            if (fix is None or fix.best is None) and accel is not None:
+                deskew = accel  # the rotation-only window did not fix: with the accelerations
+                fix, ext = self._fix_of(scan, deskew, yaw_prior, yaw_sigma, det)
         except (SonarError, ValueError):
             self.counters.sonar_errors += 1
             self.counters.fix_failures += 1
@@ -975,6 +1012,13 @@ class NavigationPipeline:
         if not hyp.consistent or not self._agrees_with_prior(hyp.xy_m):
             self.counters.fix_failures += 1
             return False
+        if accel is not None and det is not None and ext is not None:
+            try:
+                walls_m, hyp = self._kinematic_fix(scan, det, deskew, accel, dt_s, t_ref, ext,
+                                                   hyp, compass, yaw_prior, yaw_sigma)
+            except (SonarError, ValueError):
+                self.counters.sonar_errors += 1
+                walls_m = []
         # The fix's covariance only reflects the line fits. Before the first fix the window was
         # de-skewed by rotation only: a speed up to fix_speed_mps (uniform, σ = v/√3) moves the
         # pings by up to v·T/2 from the middle one over a window of T seconds.
@@ -1008,6 +1052,16 @@ class NavigationPipeline:
 
         def set_state(a: Adapter) -> None:
             b = belief
+            if walls_m:
+                # The window's walls at their own times: applied to the dead-reckoned start
+                # (first fix) or to a vague belief at t_ref (re-initialisation), they give the
+                # pose and the velocity together (the fix only chose their map walls).
+                if not (keep_velocity and not reset_velocity):
+                    a.set_belief(self._vague_belief_at(t_ref, compass))
+                snap = a.snapshot()
+                if all(a.update(m).accepted for m in walls_m):
+                    return
+                a.restore(snap)
             if keep_velocity and not reset_velocity:
                 # Before the first fix the vague start dead-reckoned the IMU from its own
                 # velocity and bias priors: the fix is applied to it as an update, so that the
@@ -1036,6 +1090,99 @@ class NavigationPipeline:
         self._bad_since_ns = None
         return True
 
+    def _kinematic_fix(
+        self, scan: Scan, det: Any, deskew: NDArray[np.float64], accel: NDArray[np.float64],
+        dt_s: NDArray[np.float64], t_ref: int, ext: Extraction, hyp: Any, compass: float,
+        yaw_prior: float, yaw_sigma: float,
+    ) -> tuple[list[Measurement], Any]:
+        """The fix window's walls as :class:`DeskewedWall` measurements at ``t_ref`` on the map
+        walls the fix matched them to, and the fix they come from.
+
+        The window (``deskew``: rotation and measured accelerations, no velocity) is re-de-skewed
+        ``fix_iterations`` times with the velocity that its walls give on a vague prior, and
+        fixed again, so that the walls' velocity sensitivity is taken about a velocity close to
+        the answer (a window of 10 s at 0.3 m/s smears the walls by metres)."""
+        c = self.config
+        # Two fixes of the window agree within the blur the rotation-only fix allows for.
+        span_s = float(dt_s[-1] - dt_s[0])
+        blur = np.diag([(c.fix_speed_mps / math.sqrt(3.0) * span_s / 2.0) ** 2] * 2
+                       + [c.fix_sigma_rad**2])
+        meas = self._window_walls(scan, det, deskew, dt_s, t_ref, ext, hyp)
+        # Walls de-skewed by rotation only still carry the accelerations: only usable once
+        # re-de-skewed with them.
+        modelled = deskew is accel
+        base = accel
+        hyp0 = hyp
+        for _ in range(c.fix_iterations):
+            if len(meas) < 2:
+                break
+            est = EkfEstimator(ImuDrivenPlanar(), self._vague_belief_at(t_ref, compass))
+            if not all(est.update(m).accepted for m in meas):
+                break
+            v = est.belief.x[_V]
+            d2 = base.copy()
+            d2[:, :2] += np.outer(dt_s, rotation(hyp.yaw_rad).T @ v)
+            fix2, ext2 = self._fix_of(scan, d2, yaw_prior, yaw_sigma, det)
+            if fix2 is None or fix2.best is None or ext2 is None:
+                break
+            hyp2 = resolve_symmetric(fix2, yaw_prior, yaw_sigma, c.gate_probability)
+            if not hyp2.consistent or not _same_pose(hyp, hyp2, blur):
+                break
+            meas2 = self._window_walls(scan, det, d2, dt_s, t_ref, ext2, hyp2)
+            if len(meas2) < len(meas):
+                break
+            meas, hyp = meas2, hyp2
+            modelled = True
+        if not modelled or len({m.landmark_id for m in meas}) < c.fix_min_walls:
+            return [], hyp0  # too few walls to tell the velocity: the first fix as it was
+        return meas, hyp
+
+    def _window_walls(
+        self, scan: Scan, det: Any, deskew: NDArray[np.float64], dt_s: NDArray[np.float64],
+        t_ref: int, ext: Extraction, hyp: Any,
+    ) -> list[Measurement]:
+        """:meth:`_kinematic_fix`'s measurements for one de-skew of the window."""
+        c = self.config
+        lm = self._landmarks
+        r = det.range_m
+        with np.errstate(invalid="ignore"):
+            idx = np.flatnonzero(np.isfinite(r) & (r > 0))
+        echoes = scan.points_body_m(idx, r[idx], c.mount, deskew)
+        kept: list[int] = []
+        dropped = self.counters.walls_dropped
+        walls, gs = self._refit_walls(ext, echoes, dt_s[idx], hyp.yaw_rad, kept)
+        # What the de-skew leaves: the accelerometer's unknown bias b moves each ping by
+        # ½ b Δt² (the same sensitivity with ½ Δt² for Δt), σ_b the bias prior per axis.
+        _, gbs = self._refit_walls(ext, echoes, 0.5 * dt_s[idx] ** 2, hyp.yaw_rad)
+        self.counters.walls_dropped = dropped  # counted for the sectors only
+        ex = inflate_extraction(stamp_extraction(dataclasses.replace(ext, walls=walls, corners=()),
+                                                 t_ref), c.wall_sigma_m, c.wall_sigma_rad,
+                                c.corner_sigma_m, c.wall_end_sigma_m)
+        v0 = deskew_velocity(deskew, dt_s, hyp.yaw_rad)
+        sb2 = c.init.accel_bias_sigma_mps2**2
+        out: list[Measurement] = []
+        for w, g, gb, iw in zip(ex.walls, gs, gbs, kept, strict=True):
+            seg = hyp.matched_walls[iw] if iw < len(hyp.matched_walls) else -1
+            if seg < 0 or g is None:
+                continue
+            if seg < self._n_walls:
+                i = lm.wall_ids.index(f"wall:{seg}")
+            else:  # an obstacle: the face whose normal the wall sees
+                faces = [i for i, lid in enumerate(lm.wall_ids)
+                         if lid.startswith(f"obstacle:{seg - self._n_walls}:")]
+                i = min(faces, key=lambda i: abs(float(wrap_angle(
+                    lm.walls[i].normal_rad - hyp.yaw_rad - w.normal_rad))))
+            line = lm.walls[i]
+            if c.wall_normal_velocity_only:
+                nrm = np.array([math.cos(line.normal_rad), math.sin(line.normal_rad)])
+                g = g @ np.outer(nrm, nrm)
+            R = np.asarray(w.cov, dtype=np.float64)
+            if gb is not None:
+                R = R + sb2 * (gb @ gb.T)
+            out.append(Measurement(t_ref, np.array([w.distance_m, w.normal_rad]), R,
+                                   DeskewedWall(line, g, v0), lm.wall_ids[i], math.inf))
+        return out
+
     def _agrees_with_prior(self, xy_m: NDArray[np.float64]) -> bool:
         """Before the first fix, a prior position (``initial_xy_m``) must be within its 3σ."""
         c = self.config
@@ -1045,17 +1192,18 @@ class NavigationPipeline:
         return d <= 3.0 * c.initial_sigma_m
 
     def _fix_of(self, scan: Scan, deskew: NDArray[np.float64], yaw_prior: float,
-                yaw_sigma: float) -> PoseFix | None:
+                yaw_sigma: float, det: Any = None) -> tuple[PoseFix | None, Extraction | None]:
+        """The fix and, for the robust extractor, the extraction it was made from."""
         c = self.config
         if c.extractor == "paper":
             body, idx = paper_points(scan, c.mount, c.paper)
             body = _deskew_points(body, idx, deskew)
             res = paper_features(scan, body, idx, c.pool, yaw_prior, c.paper)
-            return res.extraction.fix
-        ext = extract_features(scan, c.mount, c.lines, deskew=deskew,
+            return res.extraction.fix, None
+        ext = extract_features(scan, c.mount, c.lines, detections=det, deskew=deskew,
                                speed_of_sound_m_s=c.speed_of_sound_m_s)
         return pose_fix(ext, c.pool, yaw_prior_rad=yaw_prior, yaw_prior_sigma_rad=yaw_sigma,
-                        config=c.posefix)
+                        config=c.posefix), ext
 
     # Per-ping echoes (EKF) -----------------------------------------------------------------
 
@@ -1229,7 +1377,7 @@ class NavigationPipeline:
 
     def _refit_walls(
         self, ext: Extraction, echoes: NDArray[np.float64], dt_s: NDArray[np.float64],
-        yaw_ref: float,
+        yaw_ref: float, kept: list[int] | None = None,
     ) -> tuple[tuple[WallFeature, ...], tuple[NDArray[np.float64] | None, ...]]:
         """Refit every wall on its inliers seen at incidence below ``max_incidence_rad`` and
         compute its velocity sensitivity; walls left with fewer than ``min_refit_points`` are
@@ -1237,13 +1385,14 @@ class NavigationPipeline:
 
         Why: at grazing incidence the 2° beam's near edge reaches the wall ``r tan(i) · Δφ/2``
         before its axis (tens of cm at 70°, 3 m), so those echoes are short and tilt the line.
+        ``kept``, when given, receives the indices in ``ext.walls`` of the walls returned.
         """
         c = self.config
         cos_max = math.cos(c.max_incidence_rad)
         head = c.mount.xy_m
         walls: list[WallFeature] = []
         gs: list[NDArray[np.float64] | None] = []
-        for w in ext.walls:
+        for iw, w in enumerate(ext.walls):
             band = max(3.0 * math.sqrt(max(float(w.cov[0, 0]), 0.0) * w.n_points),
                        c.lines.refine_min_inlier_m)
             k = wall_inliers(echoes, w.distance_m, w.normal_rad, w.endpoints_m, band)
@@ -1264,6 +1413,8 @@ class NavigationPipeline:
                                         n_points=len(k))
             walls.append(w)
             gs.append(wall_velocity_sensitivity(pts, dt_s[k], yaw_ref))
+            if kept is not None:
+                kept.append(iw)
         return tuple(walls), tuple(gs)
 
     def _associate(self, belief: Belief, ext: Extraction, sens: _Sensitivity,
@@ -1427,3 +1578,23 @@ def _deskew_points(body: NDArray[np.float64], ping_index: NDArray[np.intp],
     cs, sn = np.cos(d[:, 2]), np.sin(d[:, 2])
     return np.stack([d[:, 0] + cs * body[:, 0] - sn * body[:, 1],
                      d[:, 1] + sn * body[:, 0] + cs * body[:, 1]], axis=-1)
+
+
+def _linear_motion(deskew: NDArray[np.float64], dt_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The least-squares constant-velocity part ``v_b Δt_i`` ``(n, 2)`` of a de-skew's translation
+    (reference body frame; :func:`navfilter.fusion.deskew.deskew_velocity` before the rotation)."""
+    d = np.asarray(deskew, dtype=np.float64)[:, :2]
+    den = float(dt_s @ dt_s)
+    if den <= 0:
+        return np.zeros_like(d)
+    return np.outer(dt_s, (dt_s @ d) / den)
+
+
+def _same_pose(a: Any, b: Any, extra: NDArray[np.float64]) -> bool:
+    """Two fix hypotheses within 4σ of each other (their covariances plus ``extra``)."""
+    d = np.array([b.x_m - a.x_m, b.y_m - a.y_m, float(wrap_angle(b.yaw_rad - a.yaw_rad))])
+    C = np.asarray(a.cov, dtype=np.float64) + np.asarray(b.cov, dtype=np.float64) + extra
+    try:
+        return float(d @ np.linalg.solve(C, d)) <= 16.0
+    except np.linalg.LinAlgError:
+        return False
