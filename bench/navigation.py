@@ -20,7 +20,9 @@ scenario and filter it prints, pooled over the seeds:
 - runtime per run and the multiple of real time.
 
 "EKF" is the EKF on the walls the robust extractor fits on 100-grad sectors (de-skewed,
-velocity-coupled); "EKFe" the EKF on each ping's echo, matched to the wall the map predicts
+velocity-coupled); "EKFk" the same with the opt-in kinematic first fix
+(``fix_motion="kinematic"``: the fix window's walls at their own times give the velocity too);
+"EKFe" the EKF on each ping's echo, matched to the wall the map predicts
 (``ekf_sonar="echoes"``, every third ping); "PF" the particle filter (5 000 particles) on the
 per-beam echoes of 20-grad sectors.
 
@@ -54,6 +56,7 @@ import statistics
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,7 +75,7 @@ from navfilter.runtime.vehiclesim import KIDNAP_AT_S, SimulatedRun, get_scenario
 from sonar.geometry import wrap_angle
 
 SCENARIOS = ("static", "lawnmower", "l-pool", "rotated-map", "kidnap")
-FILTERS = ("EKF", "EKFe", "PF")
+FILTERS = ("EKF", "EKFk", "EKFe", "PF")
 """EKF on sector walls (the extractor path), EKF on per-ping echoes, particle filter."""
 NS = 1_000_000_000
 EVAL_STEP_NS = 500_000_000
@@ -117,12 +120,19 @@ def pf_motion_noise() -> ImuMotionNoise:
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=n.damping_per_s)
 
 
-def ekf_pipeline(run: SimulatedRun, sonar: str = "walls") -> NavigationPipeline:
+def ekf_pipeline(run: SimulatedRun, sonar: Literal["walls", "echoes"] = "walls",
+                 fix_motion: Literal["rotation", "kinematic"] = "rotation") -> NavigationPipeline:
     sc = run.scenario
     cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad,
                          ekf_sonar=sonar, echo_stride=3, echo_sigma_m=0.06,
-                         compass_sigma_rad=SIM_COMPASS_SIGMA_RAD)
+                         compass_sigma_rad=SIM_COMPASS_SIGMA_RAD,
+                         fix_motion=fix_motion)
     return NavigationPipeline.with_ekf(cfg, motion_noise())
+
+
+def ekf_kinematic_pipeline(run: SimulatedRun) -> NavigationPipeline:
+    """The EKF with the opt-in kinematic first fix (PipelineConfig.fix_motion)."""
+    return ekf_pipeline(run, fix_motion="kinematic")
 
 
 def ekf_echo_pipeline(run: SimulatedRun) -> NavigationPipeline:
@@ -222,7 +232,8 @@ def one_seed(job: tuple[str, int, float | None]) -> dict[str, FilterRun]:
     run = simulate_run(name, seed, duration_s=duration)
     bound = scenario_bound(run)
     out: dict[str, FilterRun] = {}
-    for label, make in (("EKF", ekf_pipeline), ("EKFe", ekf_echo_pipeline), ("PF", pf_pipeline)):
+    for label, make in (("EKF", ekf_pipeline), ("EKFk", ekf_kinematic_pipeline),
+                        ("EKFe", ekf_echo_pipeline), ("PF", pf_pipeline)):
         pl = make(run)
         t0 = time.perf_counter()
         res = pl.run(run.events)
