@@ -416,6 +416,10 @@ def _decode_worker(path: Path, cfg: RunConfig, with_bytes: bool, conn: Connectio
         conn.send(("failed", f"{type(e).__name__}: {e}"))
     finally:
         conn.close()
+    # Everything is sent: end the process now. Returning would first free the parsed recorded
+    # estimates one object at a time (700 000 floats for the 600 s bench log), 40-60 ms that
+    # the replay waited for in join().
+    os._exit(0)
 
 
 def _decoded_elsewhere(path: Path, cfg: RunConfig, with_bytes: bool
