@@ -262,7 +262,15 @@ class PipelineConfig:
     # accelerometer biases zeroed (a consider update) static is the same. The first fix is not
     # overconfident (static velocity NEES 0.47 over its 12 kinematic seeds); seed 0's walls put
     # vx 0.20 ± 0.14 m/s (1.4σ) on the still vehicle and x 0.4 m off at t_ref, and the
-    # along-pool x is seen again only ~10 s later.
+    # along-pool x is seen again only ~10 s later. Tried and dropped: keeping the walls'
+    # velocity only where they constrain it (along an eigen-direction of the fix's posterior
+    # velocity covariance with σ > 0.1 m/s or > 0.5 × the prior's, condition the posterior on
+    # the dead-reckoned velocity there and give it back its prior variance, which also takes
+    # back the correlated position): it fires on static only (along the pool, σ 0.14 vs prior
+    # 0.34) and takes the static test from 0.32 to 0.19 m, but the 20-seed steady figures stay
+    # the kinematic fix's (static 0.102 m, p95 0.203; L-pool 0.068, RMSE/PCRLB 1.29; lawnmower
+    # 0.091) and the 15–30 s error is mixed (static seeds 0–11: better on 0, 8, 10, worse on
+    # 1, 2, 4, still worse than the rotation fix on most; L-pool seeds 2, 3 worse).
     fix_motion: Literal["rotation", "kinematic"] = "rotation"
     fix_iterations: int = 2
     fix_min_walls: int = 3
