@@ -270,7 +270,10 @@ class PipelineConfig:
     # 0.34) and takes the static test from 0.32 to 0.19 m, but the 20-seed steady figures stay
     # the kinematic fix's (static 0.102 m, p95 0.203; L-pool 0.068, RMSE/PCRLB 1.29; lawnmower
     # 0.091) and the 15–30 s error is mixed (static seeds 0–11: better on 0, 8, 10, worse on
-    # 1, 2, 4, still worse than the rotation fix on most; L-pool seeds 2, 3 worse).
+    # 1, 2, 4, still worse than the rotation fix on most; L-pool seeds 2, 3 worse). Nor
+    # inflating each wall's R by σ0² (G u)(G u)ᵀ along those directions u (σ0 the prior's):
+    # static test 0.20 m (fails), 20-seed static steady 0.109 m (p95 0.198), L-pool and
+    # lawnmower unchanged (0.068 / 1.30, 0.091).
     fix_motion: Literal["rotation", "kinematic"] = "rotation"
     fix_iterations: int = 2
     fix_min_walls: int = 3
