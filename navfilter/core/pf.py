@@ -695,7 +695,7 @@ class ParticleEstimator:
             return False
         dt = (t_ns - self._t_ns) * 1e-9
         motion = self.motion
-        if getattr(motion, "Q_DEPENDS_ON_STATE", True):
+        if motion.Q_DEPENDS_ON_STATE:
             Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
             L = _sqrt_psd(Q)
         else:

@@ -223,17 +223,24 @@ class PoseTrack:
         return relative_poses(self.at(ping_t_ns), self.at(reference_t_ns)[0])
 
 
-def deskew_velocity(deskew: ArrayLike, dt_s: ArrayLike, reference_yaw_rad: float) -> NDArray[
-    np.float64
-]:
-    """The map-frame velocity ``(2,)`` that a de-skew implies: least squares of ``d_i ≈ v_b Δt_i``
-    over the pings (reference body frame), rotated to the map, ``v0 = R(ψ_r) v_b`` (m/s)."""
+def deskew_body_velocity(deskew: ArrayLike, dt_s: ArrayLike) -> NDArray[np.float64]:
+    """Least squares of ``d_i ≈ v_b Δt_i`` over the pings: the reference body frame's velocity
+    ``v_b`` ``(2,)`` that a de-skew's translation implies (m/s; zero for no time span)."""
     d = np.asarray(deskew, dtype=np.float64)[:, :2]
     t = np.asarray(dt_s, dtype=np.float64)
     den = float(t @ t)
     if den <= 0:
         return np.zeros(2)
-    vb = (t @ d) / den
+    vb: NDArray[np.float64] = (t @ d) / den
+    return vb
+
+
+def deskew_velocity(deskew: ArrayLike, dt_s: ArrayLike, reference_yaw_rad: float) -> NDArray[
+    np.float64
+]:
+    """The map-frame velocity ``(2,)`` that a de-skew implies: :func:`deskew_body_velocity`
+    rotated to the map, ``v0 = R(ψ_r) v_b`` (m/s)."""
+    vb = deskew_body_velocity(deskew, dt_s)
     c, s = math.cos(reference_yaw_rad), math.sin(reference_yaw_rad)
     return np.array([c * vb[0] - s * vb[1], s * vb[0] + c * vb[1]])
 

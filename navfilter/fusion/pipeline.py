@@ -117,6 +117,7 @@ from navfilter.core.state import DIM, Belief, State
 from navfilter.fusion.deskew import (
     PoseTrack,
     SectorCutter,
+    deskew_body_velocity,
     deskew_velocity,
     wall_inliers,
     wall_velocity_sensitivity,
@@ -998,7 +999,8 @@ class NavigationPipeline:
                 # itself is then estimated from the walls (_kinematic_fix).
                 if kinematic:
                     accel = deskew.copy()
-                    accel[:, :2] -= _linear_motion(deskew, dt_s)
+                    # The track's constant-velocity part v_b Δt_i (least squares).
+                    accel[:, :2] -= np.outer(dt_s, deskew_body_velocity(deskew, dt_s))
                 deskew[:, :2] = 0.0
             compass = self._attitudes.yaw_at(t_ref)
             b_hat, b_sigma = 0.0, c.heading_offset_sigma_rad
@@ -1162,12 +1164,11 @@ class NavigationPipeline:
             idx = np.flatnonzero(np.isfinite(r) & (r > 0))
         echoes = scan.points_body_m(idx, r[idx], c.mount, deskew)
         kept: list[int] = []
-        dropped = self.counters.walls_dropped
-        walls, gs = self._refit_walls(ext, echoes, dt_s[idx], hyp.yaw_rad, kept)
+        # Walls dropped here are not counted: walls_dropped counts the sectors'.
+        walls, gs = self._refit_walls(ext, echoes, dt_s[idx], hyp.yaw_rad, kept, count=False)
         # What the de-skew leaves: the accelerometer's unknown bias b moves each ping by
         # ½ b Δt² (the same sensitivity with ½ Δt² for Δt), σ_b the bias prior per axis.
-        _, gbs = self._refit_walls(ext, echoes, 0.5 * dt_s[idx] ** 2, hyp.yaw_rad)
-        self.counters.walls_dropped = dropped  # counted for the sectors only
+        _, gbs = self._refit_walls(ext, echoes, 0.5 * dt_s[idx] ** 2, hyp.yaw_rad, count=False)
         ex = inflate_extraction(stamp_extraction(dataclasses.replace(ext, walls=walls, corners=()),
                                                  t_ref), c.wall_sigma_m, c.wall_sigma_rad,
                                 c.corner_sigma_m, c.wall_end_sigma_m)
@@ -1178,13 +1179,8 @@ class NavigationPipeline:
             seg = hyp.matched_walls[iw] if iw < len(hyp.matched_walls) else -1
             if seg < 0 or g is None:
                 continue
-            if seg < self._n_walls:
-                i = lm.wall_ids.index(f"wall:{seg}")
-            else:  # an obstacle: the face whose normal the wall sees
-                faces = [i for i, lid in enumerate(lm.wall_ids)
-                         if lid.startswith(f"obstacle:{seg - self._n_walls}:")]
-                i = min(faces, key=lambda i: abs(float(wrap_angle(
-                    lm.walls[i].normal_rad - hyp.yaw_rad - w.normal_rad))))
+            a = hyp.yaw_rad + w.normal_rad  # the wall's normal in the map
+            i = self._face_of(seg, np.array([math.cos(a), math.sin(a)]))
             line = lm.walls[i]
             if c.wall_normal_velocity_only:
                 nrm = np.array([math.cos(line.normal_rad), math.sin(line.normal_rad)])
@@ -1203,6 +1199,16 @@ class NavigationPipeline:
             return True
         d = math.hypot(xy_m[0] - c.initial_xy_m[0], xy_m[1] - c.initial_xy_m[1])
         return d <= 3.0 * c.initial_sigma_m
+
+    def _face_of(self, seg: int, toward: NDArray[np.float64]) -> int:
+        """Index in the map's landmarks of segment ``seg``: its pool wall, or the face of an
+        obstacle whose outward normal is nearest the map-frame direction ``toward``."""
+        lm = self._landmarks
+        if seg < self._n_walls:
+            return lm.wall_ids.index(f"wall:{seg}")
+        faces = [i for i, lid in enumerate(lm.wall_ids)
+                 if lid.startswith(f"obstacle:{seg - self._n_walls}:")]
+        return max(faces, key=lambda i: float(lm.wall_normal[i] @ toward))
 
     def _fix_of(self, scan: Scan, deskew: NDArray[np.float64], yaw_prior: float,
                 yaw_sigma: float, det: Any = None) -> tuple[PoseFix | None, Extraction | None]:
@@ -1257,15 +1263,7 @@ class NavigationPipeline:
             s_along = math.sqrt(max(float(u @ bel.P[:2, :2] @ u), 0.0))
             if abs(float(rr[0]) - r) > c.echo_gate_m + 3.0 * s_along:
                 return []
-            lid = f"wall:{j}" if j < self._n_walls else None
-            if lid is None:  # an obstacle: the face looking at the head
-                k = j - self._n_walls
-                u = np.array([math.cos(yaw + bearing), math.sin(yaw + bearing)])
-                faces = [i for i, w in enumerate(lm.wall_ids)
-                         if w.startswith(f"obstacle:{k}:")]
-                i = min(faces, key=lambda i: float(lm.wall_normal[i] @ u) * -1.0)
-            else:
-                i = lm.wall_ids.index(lid)
+            i = self._face_of(j, u)  # an obstacle's face looking at the head
             w = lm.walls[i]
             var = (c.echo_sigma_m * float(cos_inc[0])) ** 2 + c.lines.min_sigma_m**2
             m = Measurement(t, np.zeros(1), np.array([[var]]),
@@ -1390,7 +1388,7 @@ class NavigationPipeline:
 
     def _refit_walls(
         self, ext: Extraction, echoes: NDArray[np.float64], dt_s: NDArray[np.float64],
-        yaw_ref: float, kept: list[int] | None = None,
+        yaw_ref: float, kept: list[int] | None = None, count: bool = True,
     ) -> tuple[tuple[WallFeature, ...], tuple[NDArray[np.float64] | None, ...]]:
         """Refit every wall on its inliers seen at incidence below ``max_incidence_rad`` and
         compute its velocity sensitivity; walls left with fewer than ``min_refit_points`` are
@@ -1398,7 +1396,8 @@ class NavigationPipeline:
 
         Why: at grazing incidence the 2° beam's near edge reaches the wall ``r tan(i) · Δφ/2``
         before its axis (tens of cm at 70°, 3 m), so those echoes are short and tilt the line.
-        ``kept``, when given, receives the indices in ``ext.walls`` of the walls returned.
+        ``kept``, when given, receives the indices in ``ext.walls`` of the walls returned;
+        ``count``: count the dropped walls in ``walls_dropped``.
         """
         c = self.config
         cos_max = math.cos(c.max_incidence_rad)
@@ -1414,7 +1413,7 @@ class NavigationPipeline:
             cos_inc = np.abs(ray @ n) / np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-9)
             k = k[cos_inc >= cos_max]
             if len(k) < c.min_refit_points:
-                self.counters.walls_dropped += 1
+                self.counters.walls_dropped += int(count)
                 continue
             pts = echoes[k]
             if len(k) < len(ext.points_m) and len(k) != w.n_points:
@@ -1591,16 +1590,6 @@ def _deskew_points(body: NDArray[np.float64], ping_index: NDArray[np.intp],
     cs, sn = np.cos(d[:, 2]), np.sin(d[:, 2])
     return np.stack([d[:, 0] + cs * body[:, 0] - sn * body[:, 1],
                      d[:, 1] + sn * body[:, 0] + cs * body[:, 1]], axis=-1)
-
-
-def _linear_motion(deskew: NDArray[np.float64], dt_s: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The least-squares constant-velocity part ``v_b Δt_i`` ``(n, 2)`` of a de-skew's translation
-    (reference body frame; :func:`navfilter.fusion.deskew.deskew_velocity` before the rotation)."""
-    d = np.asarray(deskew, dtype=np.float64)[:, :2]
-    den = float(dt_s @ dt_s)
-    if den <= 0:
-        return np.zeros_like(d)
-    return np.outer(dt_s, (dt_s @ d) / den)
 
 
 def _same_pose(a: Any, b: Any, extra: NDArray[np.float64]) -> bool:
