@@ -170,10 +170,12 @@ class RunConfig:
         if ini.yaw_rad is not None:
             kw.update(initial_yaw_rad=ini.yaw_rad, initial_yaw_sigma_rad=ini.yaw_sigma_rad)
         if f.type == "ekf":
-            # Batch the IMU between measurements: half the CPU for no loss (measured on the
-            # lawnmower, 3 seeds: RMSE 0.27/0.18/8.1 → 0.29/0.18/8.1 m; live process 15.7 → 8.6 % of
-            # a core).
-            kw["predict_period_s"] = 0.1
+            # Batch the IMU between measurements (the compass steps every 0.2 s anyway): 0.0 →
+            # 0.1 s halved the live process's CPU (15.7 → 8.6 % of a core); 0.1 → 0.2 s takes
+            # another 10 % off the pipeline for no loss (20 seeds of each bench scenario, steady
+            # RMSE 0.1 → 0.2 s: lawnmower and rotated 0.097 → 0.096 m, l-pool 0.196 → 0.196,
+            # static 0.096 → 0.095, kidnap 0.068 → 0.068; resets unchanged).
+            kw["predict_period_s"] = 0.2
         kw.update({k: v for k, v in f.overrides.items() if k in _PIPELINE_FIELDS})
         try:
             if f.type == "pf":
