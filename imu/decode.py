@@ -138,7 +138,10 @@ class ImuSample:
     def __post_init__(self) -> None:
         for name in ("accel_frd_mps2", "gyro_frd_rad_s"):
             v = getattr(self, name)
-            if not (type(v) is tuple and len(v) == 3 and all(type(f) is float for f in v)):
+            # Three float tests written out: a generator here cost the decoding process 2 µs a
+            # sample, 50 times a second.
+            if not (type(v) is tuple and len(v) == 3 and type(v[0]) is float
+                    and type(v[1]) is float and type(v[2]) is float):
                 a = np.array(v, dtype=np.float64).reshape(-1)
                 if a.shape != (3,):
                     raise ImuDataError(f"ImuSample.{name} must have 3 components, got shape {a.shape}")

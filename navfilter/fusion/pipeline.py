@@ -702,6 +702,8 @@ class NavigationPipeline:
         t = int(ev.t_ns)
         if isinstance(ev, ImuSample):
             return self._imu(ev, t)
+        if isinstance(ev, Ping):
+            return self._ping(ev, t)
         if not self._valid(ev):
             self.counters.nonfinite += 1
             return []
@@ -714,7 +716,6 @@ class NavigationPipeline:
                 self.counters.before_start += 1
                 return []
         obs: list[Any] = []
-        sectors: list[Scan] = []
         new_u: MotionInput | None = None
         if isinstance(ev, AttitudeSample):
             self._att = ev
@@ -735,15 +736,26 @@ class NavigationPipeline:
             m = self._measurement_of(ev)
             if m is not None:
                 obs.append(m)
-        elif isinstance(ev, Ping):
-            sectors = self._feed_ping(ev)
         elif isinstance(ev, Measurement):
             obs.append(ev)
-        reports = self._advance(t, obs, force=bool(sectors) or self._echo_mode)
-        if isinstance(ev, Ping) and self._echo_mode and self._fixed and not self._lost:
-            reports += self._echo_update(ev, t)
+        reports = self._advance(t, obs, force=self._echo_mode)
         if new_u is not None:
             self._acc.hold(new_u, t)
+        self._pending += reports
+        return self._output(t)
+
+    def _ping(self, p: Ping, t: int) -> list[StepOutput]:
+        """:meth:`_process` of a ping (20 Hz): the sector it completes, or the echo update."""
+        if not self._started:
+            self.counters.before_start += 1
+            return []
+        sectors = self._feed_ping(p)
+        if not sectors and self._idle(t):
+            self._acc.advance(t)
+            return []
+        reports = self._advance(t, [], force=bool(sectors) or self._echo_mode)
+        if self._echo_mode and self._fixed and not self._lost:
+            reports += self._echo_update(p, t)
         for scan in sectors:
             reports += self._sector(scan, t)
         self._pending += reports
@@ -767,12 +779,26 @@ class NavigationPipeline:
         rate = self._unbiased_rate(t, euler_yaw_rate(att.roll_rad, att.pitch_rad, gy, gz))
         ax, ay = levelled_accel(fx, fy, fz, att.roll_rad, att.pitch_rad)
         plausible = self._plausible(ax, ay, rate)
+        if self._idle(t):
+            if plausible:
+                self._acc.hold_values(ax, ay, rate, 0.0, t)
+            else:
+                self._acc.advance(t)
+            return []
         reports = self._advance(t, [], force=self._echo_mode)
         if plausible:
             self._acc.hold_values(ax, ay, rate, 0.0, t)
         if reports:
             self._pending += reports
         return self._output(t)
+
+    def _idle(self, t: int) -> bool:
+        """Whether an event at ``t`` without measurements only advances the input: no history
+        step is due (:meth:`_advance`) and no output (:meth:`_output`). Most IMU samples and
+        pings: the fast path skips those two calls."""
+        end = self._history.end_ns
+        assert end is not None
+        return t > end and t - end < self._predict_ns and not self._echo_mode
 
     def _unbiased_rate(self, t: int, rate: float) -> float:
         """``rate`` fed to the gyro-bias tracker, and returned minus the bias it has found."""
