@@ -18,7 +18,15 @@ from navfilter.core.motion import (
     euler_yaw_rate,
     motion_input_from,
 )
-from navfilter.core.state import DIM, Belief, BeliefError, State, is_symmetric_pd, wrap_state
+from navfilter.core.state import (
+    DIM,
+    Belief,
+    BeliefError,
+    State,
+    is_symmetric_pd,
+    wrap_angles,
+    wrap_state,
+)
 
 
 def random_state(rng: np.random.Generator) -> NDArray[np.float64]:
@@ -89,6 +97,22 @@ def test_wrap_state_and_is_symmetric_pd() -> None:
     np.testing.assert_allclose(w[:, State.HDG_OFF], 0.1)
     assert is_symmetric_pd(np.eye(3)) and not is_symmetric_pd(np.diag([1.0, 0.0]))
     assert not is_symmetric_pd(np.array([[1.0, np.nan], [np.nan, 1.0]]))
+
+
+def test_wrap_angles_is_the_plain_formula_bit_for_bit() -> None:
+    # wrap_angles skips the mod where it is the identity; the bits must not change anywhere.
+    rng = np.random.default_rng(3)
+    cuts = np.array([k * math.pi / 2 for k in range(-12, 13)])
+    a = np.concatenate([
+        rng.uniform(-math.pi, math.pi, 10_000), rng.normal(0.0, 1e3, 10_000),
+        cuts, np.nextafter(cuts, np.inf), np.nextafter(cuts, -np.inf),
+        [0.0, -0.0, 5e-324, -5e-324, 1e-300, 1e308, -1e308, np.inf, -np.inf, np.nan, 7.0],
+        rng.integers(0, 2**63, 10_000).view(np.float64),  # any bit pattern, NaN payloads too
+    ])
+    with np.errstate(invalid="ignore"):
+        plain = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+        assert wrap_angles(a).tobytes() == plain.tobytes()
+        assert wrap_angles(a.reshape(-1, 2)).tobytes() == plain.tobytes()
 
 
 # ------------------------------------------------------------------------------------------
