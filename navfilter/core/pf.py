@@ -732,6 +732,13 @@ class ParticleEstimator:
         off at the bias's acceleration (measured: a still vehicle's cloud at 250 m/s and 670 m
         outside the pool after 60 s), and injected particles inherited its velocities."""
         x = self._x
+        # Cheap whole-cloud test first: hypot(vx, vy) ≤ |vx| + |vy| (hypot is within an ulp of
+        # exact, hence the margin), so the usual cloud, far inside both bounds, skips the per-row
+        # test (a NaN fails the whole-cloud test and is left to it, as before).
+        vx, vy, bx, by = np.abs(x[:, [State.VX, State.VY, State.BAX, State.BAY]]).max(axis=0)
+        if (float(vx + vy) <= 0.999 * self.max_particle_speed_mps
+                and max(bx, by) <= self.max_accel_bias_mps2):
+            return
         speed = np.hypot(x[:, State.VX], x[:, State.VY])
         bias = np.maximum(np.abs(x[:, State.BAX]), np.abs(x[:, State.BAY]))
         bad = (speed > self.max_particle_speed_mps) | (bias > self.max_accel_bias_mps2)
@@ -750,6 +757,11 @@ class ParticleEstimator:
     def _keep_finite(self, x: NDArray[np.float64]) -> bool:
         """Install ``x`` as the cloud, replacing unusable rows (non-finite or absurd) by copies of
         usable ones drawn by weight (counted); false (cloud untouched) when no row is usable."""
+        # Whole-array bounds first (NaN fails them too): a tenth of the per-row test's cost, and
+        # the usual cloud passes them.
+        if float(x.max()) <= _ABSURD and float(x.min()) >= -_ABSURD:
+            self._x = x
+            return True
         good = _usable(x)
         if not np.all(good):
             n_bad = int(np.count_nonzero(~good))
