@@ -171,6 +171,16 @@ _KERNEL_BLOCKS = np.zeros((DIM, DIM))
 for _block in ((State.X, State.Y, State.YAW, State.HDG_OFF),
                (State.VX, State.VY, State.BAX, State.BAY, State.Z)):
     _KERNEL_BLOCKS[np.ix_(_block, _block)] = 1.0
+# Each roughening adds h² = 4 % to the variance of what the echoes do not see, so a still
+# vehicle's cloud spreads along the pool between two sightings of an end wall (kidnap seed 9:
+# σx 0.05 → 0.9 m and σvx 0.11 → 0.18 m/s in 5 s). Tried against it and dropped, 20 seeds per
+# scenario, because one run or two got worse each time: after an update only, caps of 0.01 m/s
+# and 0.001 m/s² (kidnap back within 2 turns 16 → 19 of 20, but a rotated-map run reset: steady
+# RMSE 0.099 → 0.43 m); Liu & West's shrinkage (x ← x̄ + a (x − x̄), a² + h²d² = 1: the kernel
+# keeps the covariance) after an update (static 0.074 → 0.063 m, but a lawnmower and an L-pool
+# run lost, 11 and 6.7 m); the same on velocity and biases only (lawnmower 0.101 → 0.079 m,
+# kidnap 18/20, but a false fix 13.7 m off at 7 s); and only for a converged cloud (σ < 0.5 m:
+# lawnmower 0.145 m, 2 resets).
 _DEFAULT_JITTER_CAP = {
     State.X: 0.1, State.Y: 0.1, State.YAW: math.radians(2.0), State.VX: 0.1, State.VY: 0.1,
 }

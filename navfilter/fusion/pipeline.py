@@ -263,7 +263,12 @@ class PipelineConfig:
     # accelerometer biases zeroed (a consider update) static is the same. The first fix is not
     # overconfident (static velocity NEES 0.47 over its 12 kinematic seeds); seed 0's walls put
     # vx 0.20 ± 0.14 m/s (1.4σ) on the still vehicle and x 0.4 m off at t_ref, and the
-    # along-pool x is seen again only ~10 s later. Tried and dropped: keeping the walls'
+    # along-pool x is seen again only ~10 s later (that static run's seeds 0–9 from 15 s: mean
+    # 0.168 m, rotation 0.142 m; the rotation fix fails the test's 0.2 m on seeds 4 and 5 too).
+    # As the default it also failed tests/test_live_e2e.py's emulated lawnmower (steady RMSE
+    # 0.259 m against 0.25, a 2.1 s gap in the estimates), though it takes the bundled demo
+    # logs' RMSE from 0.72 to 0.18 m (lawnmower) and 1.07 to 0.63 m (rotated map): their 40 s
+    # begin with a moving first fix. Tried and dropped: keeping the walls'
     # velocity only where they constrain it (along an eigen-direction of the fix's posterior
     # velocity covariance with σ > 0.1 m/s or > 0.5 × the prior's, condition the posterior on
     # the dead-reckoned velocity there and give it back its prior variance, which also takes
