@@ -24,9 +24,9 @@ from navfilter.core.state import (
     BeliefError,
     State,
     is_symmetric_pd,
-    wrap_angles,
     wrap_state,
 )
+from sonar.geometry import wrap_angle
 
 
 def random_state(rng: np.random.Generator) -> NDArray[np.float64]:
@@ -99,8 +99,9 @@ def test_wrap_state_and_is_symmetric_pd() -> None:
     assert not is_symmetric_pd(np.array([[1.0, np.nan], [np.nan, 1.0]]))
 
 
-def test_wrap_angles_is_the_plain_formula_bit_for_bit() -> None:
-    # wrap_angles skips the mod where it is the identity; the bits must not change anywhere.
+def test_wrap_angle_is_the_plain_formula_bit_for_bit() -> None:
+    # On a large array wrap_angle skips the mod where it is the identity; the bits must not
+    # change anywhere.
     rng = np.random.default_rng(3)
     cuts = np.array([k * math.pi / 2 for k in range(-12, 13)])
     a = np.concatenate([
@@ -111,8 +112,8 @@ def test_wrap_angles_is_the_plain_formula_bit_for_bit() -> None:
     ])
     with np.errstate(invalid="ignore"):
         plain = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-        assert wrap_angles(a).tobytes() == plain.tobytes()
-        assert wrap_angles(a.reshape(-1, 2)).tobytes() == plain.tobytes()
+        assert wrap_angle(a).tobytes() == plain.tobytes()
+        assert wrap_angle(a.reshape(-1, 2)).tobytes() == plain.tobytes()
 
 
 # ------------------------------------------------------------------------------------------

@@ -49,7 +49,8 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from navfilter.core.state import DIM, State, wrap_angles
+from navfilter.core.state import DIM, State
+from sonar.geometry import wrap_angle
 
 __all__ = [
     "STANDARD_GRAVITY_MPS2",
@@ -227,8 +228,8 @@ class ImuDrivenPlanar:
         out[..., _Y] = x[..., _Y] + phi1 * x[..., _VY] + phi2 * amy
         out[..., _VX] = decay * x[..., _VX] + phi1 * amx
         out[..., _VY] = decay * x[..., _VY] + phi1 * amy
-        out[..., _YAW] = wrap_angles(x[..., _YAW] + r * dt_s)
-        out[..., _HDG] = wrap_angles(x[..., _HDG])
+        out[..., _YAW] = wrap_angle(x[..., _YAW] + r * dt_s)
+        out[..., _HDG] = wrap_angle(x[..., _HDG])
         out[..., _Z] = x[..., _Z] + u.vz_mps * dt_s
         return out
 

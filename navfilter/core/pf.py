@@ -146,7 +146,8 @@ from numpy.typing import ArrayLike, NDArray
 from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import Measurement, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
-from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_angles, wrap_state
+from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_state
+from sonar.geometry import wrap_angle
 from sonar.poolmap import PoolMap
 
 __all__ = ["ParticleEstimator", "ParticleSnapshot", "systematic_indices", "systematic_resample"]
@@ -261,7 +262,7 @@ def _weighted_mean_cov(
         mean[angular] = _circular_mean(x[:, angular], w)
     e = x - mean
     if np.any(angular):
-        e[:, angular] = wrap_angles(e[:, angular])
+        e[:, angular] = wrap_angle(e[:, angular])
     ew = e * w[:, None]
     k = e.shape[1]
     rows = max(1, _GEMM_ELEMENTS // max(1, k * k))

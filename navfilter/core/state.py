@@ -31,6 +31,8 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sonar.geometry import wrap_angle
+
 __all__ = [
     "ANGULAR_STATES",
     "DIM",
@@ -38,7 +40,6 @@ __all__ = [
     "BeliefError",
     "State",
     "is_symmetric_pd",
-    "wrap_angles",
     "wrap_state",
 ]
 
@@ -71,29 +72,11 @@ class BeliefError(ValueError):
     """A state or covariance that cannot form a belief (shape, non-finite, not SPD)."""
 
 
-_TAU = 2.0 * np.pi
-
-
-def wrap_angles(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Angles ``a`` (rad, an array of any shape ≥ 1-d) wrapped to (−π, π] as a new array: bit for
-    bit ``π − mod(π − a, 2π)``.
-
-    The ``mod`` (~9 ns an element, the costly part) is taken only where ``t = π − a`` lies outside
-    ``[0, 2π)``: inside, ``mod(t, 2π)`` is ``t`` exactly, and nearly all of a cloud's angles and
-    residuals lie inside. NaN and ±inf take the ``mod`` (NaN out, as before).
-    """
-    t = np.pi - np.asarray(a, dtype=np.float64)
-    outside = ~((t >= 0.0) & (t < _TAU))
-    if outside.any():
-        t[outside] = np.mod(t[outside], _TAU)
-    return np.subtract(np.pi, t, out=t)
-
-
 def wrap_state(x: ArrayLike) -> NDArray[np.float64]:
     """Copy of ``x`` (``(DIM,)`` or ``(N, DIM)``) with YAW and HDG_OFF wrapped to (−π, π]."""
     out = np.array(x, dtype=np.float64)
     idx = list(ANGULAR_STATES)
-    out[..., idx] = wrap_angles(out[..., idx])
+    out[..., idx] = wrap_angle(out[..., idx])
     return out
 
 
