@@ -301,13 +301,13 @@ def test_kinematic_first_fix_moving_vehicle_lpool() -> None:
     """L-pool seed 9: the vehicle is at 0.3 m/s when it first fixes and its dead-reckoned velocity
     is 0.3–0.4 m/s off. The kinematic fix (the window's walls at their own times, velocity-coupled)
     gives a velocity within 3σ of the truth 1 s after the fix and the run never resets; the
-    rotation-only fix that keeps the dead-reckoned velocity re-initialised twice here (RMSE from
-    25 s: 1.46 m against 0.12 m)."""
+    rotation-only fix that keeps the dead-reckoned velocity, without the relinearised de-skew,
+    re-initialised twice here (RMSE from 25 s: 1.46 m against 0.12 m)."""
     run = lpool_run_9()
     out = {}
     for motion in ("kinematic", "rotation"):
         pl = make("ekf", run)
-        pl.config = dataclasses.replace(pl.config, fix_motion=motion)
+        pl.config = dataclasses.replace(pl.config, fix_motion=motion, deskew_iterations=0)
         out[motion] = pl.run(run.events)
     res = out["kinematic"]
     assert_sane(res)
@@ -324,8 +324,31 @@ def test_kinematic_first_fix_moving_vehicle_lpool() -> None:
     assert np.all(np.abs(dv) < 0.3)
 
 
+def test_relinearised_deskew_keeps_a_moving_first_fix_lpool() -> None:
+    """The same run with the default rotation-only fix: after it the velocity is 0.3–0.6 m/s off
+    and the first sectors, de-skewed with it, give walls bent by up to 25° that the first-order
+    velocity coupling cannot explain. De-skewed again with the velocity their update implies
+    (``deskew_iterations``), the run is lost once instead of twice and back on track sooner:
+    RMSE from 30 s 0.14 m, without 1.55 m."""
+    run = lpool_run_9()
+    out = {}
+    for iterations in (2, 0):
+        pl = make("ekf", run)
+        pl.config = dataclasses.replace(pl.config, deskew_iterations=iterations)
+        out[iterations] = pl.run(run.events)
+    res = out[2]
+    assert_sane(res)
+    assert res.counters["relinearised"] > 0 and out[0].counters["relinearised"] == 0
+    assert res.counters["resets"] < out[0].counters["resets"]
+    rmse, _, yaw = accuracy(run, res, 30.0)
+    assert rmse < 0.3 and yaw < 0.5
+    assert rmse < 0.2 * accuracy(run, out[0], 30.0)[0]
+
+
 def test_fix_motion_config_checked() -> None:
     with pytest.raises(ValueError, match="fix_motion"):
         PipelineConfig(POOL_25X7, fix_motion="translation")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="fix_iterations"):
         PipelineConfig(POOL_25X7, fix_iterations=-1)
+    with pytest.raises(ValueError, match="deskew_iterations"):
+        PipelineConfig(POOL_25X7, deskew_iterations=-1)

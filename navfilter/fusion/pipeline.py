@@ -43,7 +43,10 @@ Per event (in order)
      chi-square gates and joint compatibility) *inside* the history's rewind, against the belief
      at that time. Each wall is a :class:`~navfilter.fusion.features.DeskewedWall`: its
      sensitivity to the de-skew's velocity is part of the model, so the update corrects the
-     velocity too and the gate allows for its uncertainty.
+     velocity too and the gate allows for its uncertainty. That model is linear; when the update
+     would move the velocity by more than it can follow (``deskew_relinearise_m``), the sector
+     is de-skewed again with the updated velocity, refitted and re-associated before it is
+     applied (``deskew_iterations``, Gauss–Newton on the de-skew).
    * EKF, ``ekf_sonar = "echoes"``: every ``echo_stride``-th ping's first strong return
      (:func:`sonar.lines.detect_ping`) is matched to the wall the map predicts along its beam
      (ray cast from the predicted pose; the range must agree within ``echo_gate_m`` plus 3σ of
@@ -244,6 +247,13 @@ class PipelineConfig:
     lost_outside_m: float = 1.0
     # De-skewed walls: keep only the velocity across the matched map wall in G (see _associate).
     wall_normal_velocity_only: bool = True
+    # Relinearised de-skew (an iterated EKF on the de-skew, see _relinearised): while a sector's
+    # update would move the velocity enough to shift its end pings by more than
+    # deskew_relinearise_m, the sector is de-skewed again with that velocity and refitted, up to
+    # deskew_iterations times. 20 seeds each: L-pool steady RMSE 0.213 → 0.067 m (RMSE/PCRLB
+    # 4.06 → 1.28, resets 7 → 3), static 0.097 → 0.089 m, lawnmower 0.098 → 0.097 m.
+    deskew_iterations: int = 2
+    deskew_relinearise_m: float = 0.05
     lost_after_s: float = 6.0
     lost_nis_per_dof: float = 6.0
     # The EKF's first fix: a pose update of the dead-reckoned vague belief (keeps velocity, biases
@@ -319,7 +329,7 @@ class PipelineConfig:
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
                         "corner_sigma_m", "wall_end_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
-                        "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps")
+                        "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps", "deskew_relinearise_m")
         for name in non_negative:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -344,6 +354,9 @@ class PipelineConfig:
         if self.echo_stride < 1 or not (self.echo_sigma_m > 0 and self.echo_gate_m > 0):
             raise ValueError(f"need echo_stride ≥ 1, echo_sigma_m > 0, echo_gate_m > 0; got "
                              f"{self.echo_stride!r}, {self.echo_sigma_m!r}, {self.echo_gate_m!r}")
+        if not (isinstance(self.deskew_iterations, int) and self.deskew_iterations >= 0):
+            raise ValueError(f"PipelineConfig.deskew_iterations must be an integer ≥ 0, got "
+                             f"{self.deskew_iterations!r}")
         if self.fix_motion not in ("rotation", "kinematic") or self.fix_iterations < 0:
             raise ValueError(f"need fix_motion 'rotation' or 'kinematic' and fix_iterations ≥ 0, "
                              f"got {self.fix_motion!r}, {self.fix_iterations!r}")
@@ -391,6 +404,7 @@ class PipelineCounters:
     initialisations: int = 0
     resets: int = 0
     lost: int = 0
+    relinearised: int = 0
     absurd_velocity: int = 0
     implausible_position: int = 0
     invalid_belief: int = 0
@@ -1368,7 +1382,7 @@ class NavigationPipeline:
             nonlocal assoc_rejected
             out: list[Any] = []
             if use_features and n_features:
-                out += self._associate(ad.belief(), ext, sens, t_ref)
+                out += self._relinearised(ad, scan, deskew, t_ref, ext, sens)
                 assoc_rejected = self._last_assoc_rejected
             if use_echoes and len(echoes):
                 out.append(EchoPoints(t_ref, echoes))
@@ -1384,11 +1398,55 @@ class NavigationPipeline:
         self._health(t_ref, n_features, assoc_rejected, res.reports)
         return list(res.reports)
 
-    def _extract(self, scan: Scan, deskew: NDArray[np.float64], t_ref: int) -> tuple[
-        Extraction, NDArray[np.float64], _Sensitivity
-    ]:
+    def _relinearised(self, ad: Adapter, scan: Scan, deskew: NDArray[np.float64], t_ref: int,
+                      ext: Extraction, sens: _Sensitivity) -> list[Measurement]:
+        """The sector's measurements against the belief at ``t_ref``, de-skewed again with the
+        velocity their own update implies while it differs from the de-skew's (module docstring).
+
+        Why: a :class:`DeskewedWall` follows the de-skew velocity only to first order (``G``).
+        After a first fix taken on the move the velocity is known to tenths of m/s; a wall
+        de-skewed 0.3 m/s wrong comes out bent by 25°, on other inliers, far from what ``G``
+        predicts, and the update is then wrong and sure of it (L-pool seed 9: lost twice).
+        Gauss–Newton on the de-skew: update aside, de-skew with the posterior velocity, refit,
+        associate again; the history applies the last fit once.
+        """
+        meas = self._associate(ad.belief(), ext, sens, t_ref)
+        c = self.config
+        if self.is_pf or not sens.G:
+            return meas
+        dt_s = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
+        span_s = float(np.max(np.abs(dt_s)))
+        motion = self.estimator.motion
+        for _ in range(c.deskew_iterations):
+            if not any(isinstance(m.model, DeskewedWall) for m in meas):
+                break
+            aside = EkfEstimator(motion, ad.belief())
+            for m in meas:
+                aside.update(m)
+            dv = aside.belief.x[_V] - sens.v0_mps
+            if math.hypot(dv[0], dv[1]) * span_s <= c.deskew_relinearise_m:
+                break
+            # d_i += R(ψ_r)ᵀ Δv Δt_i: the same track with the posterior velocity.
+            yaw_ref = float(self._track.at(t_ref)[0, 2])
+            cy, sy = math.cos(yaw_ref), math.sin(yaw_ref)
+            deskew = deskew.copy()
+            deskew[:, :2] += np.outer(dt_s, [cy * dv[0] + sy * dv[1], -sy * dv[0] + cy * dv[1]])
+            try:
+                ext2, _, sens2 = self._extract(scan, deskew, t_ref, again=True)
+            except (SonarError, ValueError):
+                break
+            if not sens2.G:
+                break
+            self.counters.relinearised += 1
+            ext, sens = ext2, sens2
+            meas = self._associate(ad.belief(), ext, sens, t_ref)
+        return meas
+
+    def _extract(self, scan: Scan, deskew: NDArray[np.float64], t_ref: int,
+                 again: bool = False) -> tuple[Extraction, NDArray[np.float64], _Sensitivity]:
         """Features (stamped, noise floors added), the de-skewed per-beam echo points and the
-        walls' sensitivity to the de-skew velocity."""
+        walls' sensitivity to the de-skew velocity. ``again``: a relinearised refit of the last
+        sector (it replaces the recorded extraction; dropped walls are not counted twice)."""
         c = self.config
         det = detect_scan(scan, c.lines, c.speed_of_sound_m_s)
         r = det.range_m
@@ -1407,13 +1465,15 @@ class NavigationPipeline:
             sens = none
         else:
             ext = extract_features(scan, c.mount, c.lines, detections=det, deskew=deskew)
-            walls, gs = self._refit_walls(ext, echoes, dt_pings[idx], yaw_ref)
+            walls, gs = self._refit_walls(ext, echoes, dt_pings[idx], yaw_ref, count=not again)
             # Corners derived from walls add nothing to them (sonar/posefix.py) and would index
             # walls that the refit may have dropped.
             ext = dataclasses.replace(ext, walls=walls, corners=())
             sens = _Sensitivity(deskew_velocity(deskew, dt_pings, yaw_ref), gs)
         ext = inflate_extraction(stamp_extraction(ext, t_ref), c.wall_sigma_m, c.wall_sigma_rad,
                                  c.corner_sigma_m, c.wall_end_sigma_m)
+        if again and self.extractions:
+            self.extractions.pop()
         self.extractions.append((t_ref, ext))
         return ext, echoes, sens
 
