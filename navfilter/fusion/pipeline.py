@@ -265,10 +265,11 @@ class PipelineConfig:
     # map walls the fix matched) to the dead-reckoned start, so that the velocity comes from the
     # walls; it re-de-skews fix_iterations times with that velocity and fixes again, and needs
     # fix_min_walls map walls (else "rotation"). fix_motion_reinit: also when re-initialising
-    # (20 L-pool seeds: worse, look-alike fixes on the whole window). Not the default yet: over
-    # 20 seeds it takes the L-pool EKF's steady RMSE from 0.213 to 0.068 m (RMSE/PCRLB 4.06 →
-    # 1.29) and the lawnmower's from 0.098 to 0.091 m, but the static one from 0.097 to 0.102 m
-    # (p95 0.183 → 0.202; tests/test_navigation.py's static run: 0.12 → 0.28 m from 15 s;
+    # (20 L-pool seeds: worse, look-alike fixes on the whole window). Not the default: since the
+    # relinearised de-skew (deskew_iterations) the L-pool is the same either way (20 seeds:
+    # 0.067 m, RMSE/PCRLB 1.28). Before it, over 20 seeds it took the L-pool EKF's steady RMSE
+    # from 0.213 to 0.068 m and the lawnmower's from 0.098 to 0.091 m, but the static one from
+    # 0.097 to 0.102 m (p95 0.183 → 0.202; tests/test_navigation.py's static run: 0.12 → 0.28 m from 15 s;
     # bench/navigation.py runs it as "EKFk"). Not the bias: with the fix's gain on the
     # accelerometer biases zeroed (a consider update) static is the same. The first fix is not
     # overconfident (static velocity NEES 0.47 over its 12 kinematic seeds); seed 0's walls put
