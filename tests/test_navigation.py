@@ -325,7 +325,7 @@ def test_kinematic_first_fix_moving_vehicle_lpool() -> None:
 
 
 def test_relinearised_deskew_keeps_a_moving_first_fix_lpool() -> None:
-    """The same run with the default rotation-only fix: after it the velocity is 0.3–0.6 m/s off
+    """The same run with the rotation-only fix: after it the velocity is 0.3–0.6 m/s off
     and the first sectors, de-skewed with it, give walls bent by up to 25° that the first-order
     velocity coupling cannot explain. De-skewed again with the velocity their update implies
     (``deskew_iterations``), the run is lost once instead of twice and back on track sooner:
@@ -334,7 +334,8 @@ def test_relinearised_deskew_keeps_a_moving_first_fix_lpool() -> None:
     out = {}
     for iterations in (2, 0):
         pl = make("ekf", run)
-        pl.config = dataclasses.replace(pl.config, deskew_iterations=iterations)
+        pl.config = dataclasses.replace(pl.config, fix_motion="rotation",
+                                        deskew_iterations=iterations)
         out[iterations] = pl.run(run.events)
     res = out[2]
     assert_sane(res)
