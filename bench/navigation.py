@@ -20,8 +20,9 @@ scenario and filter it prints, pooled over the seeds:
 - runtime per run and the multiple of real time.
 
 "EKF" is the EKF on the walls the robust extractor fits on 100-grad sectors (de-skewed,
-velocity-coupled); "EKFk" the same with the opt-in kinematic first fix
-(``fix_motion="kinematic"``: the fix window's walls at their own times give the velocity too);
+velocity-coupled; the default kinematic first fix: the fix window's walls at their own times give
+the velocity too); "EKFr" the same with the rotation-only first fix (``fix_motion="rotation"``,
+the default until the relinearised de-skew: it keeps the dead-reckoned velocity);
 "EKFe" the EKF on each ping's echo, matched to the wall the map predicts
 (``ekf_sonar="echoes"``, every third ping); "PF" the particle filter (5 000 particles) on the
 per-beam echoes of 20-grad sectors.
@@ -75,7 +76,7 @@ from navfilter.runtime.vehiclesim import KIDNAP_AT_S, SimulatedRun, get_scenario
 from sonar.geometry import wrap_angle
 
 SCENARIOS = ("static", "lawnmower", "l-pool", "rotated-map", "kidnap")
-FILTERS = ("EKF", "EKFk", "EKFe", "PF")
+FILTERS = ("EKF", "EKFr", "EKFe", "PF")
 """EKF on sector walls (the extractor path), EKF on per-ping echoes, particle filter."""
 NS = 1_000_000_000
 EVAL_STEP_NS = 500_000_000
@@ -121,7 +122,7 @@ def pf_motion_noise() -> ImuMotionNoise:
 
 
 def ekf_pipeline(run: SimulatedRun, sonar: Literal["walls", "echoes"] = "walls",
-                 fix_motion: Literal["rotation", "kinematic"] = "rotation") -> NavigationPipeline:
+                 fix_motion: Literal["rotation", "kinematic"] = "kinematic") -> NavigationPipeline:
     sc = run.scenario
     cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad,
                          ekf_sonar=sonar, echo_stride=3, echo_sigma_m=0.06,
@@ -130,9 +131,9 @@ def ekf_pipeline(run: SimulatedRun, sonar: Literal["walls", "echoes"] = "walls",
     return NavigationPipeline.with_ekf(cfg, motion_noise())
 
 
-def ekf_kinematic_pipeline(run: SimulatedRun) -> NavigationPipeline:
-    """The EKF with the opt-in kinematic first fix (PipelineConfig.fix_motion)."""
-    return ekf_pipeline(run, fix_motion="kinematic")
+def ekf_rotation_pipeline(run: SimulatedRun) -> NavigationPipeline:
+    """The EKF with the rotation-only first fix (PipelineConfig.fix_motion)."""
+    return ekf_pipeline(run, fix_motion="rotation")
 
 
 def ekf_echo_pipeline(run: SimulatedRun) -> NavigationPipeline:
@@ -232,7 +233,7 @@ def one_seed(job: tuple[str, int, float | None]) -> dict[str, FilterRun]:
     run = simulate_run(name, seed, duration_s=duration)
     bound = scenario_bound(run)
     out: dict[str, FilterRun] = {}
-    for label, make in (("EKF", ekf_pipeline), ("EKFk", ekf_kinematic_pipeline),
+    for label, make in (("EKF", ekf_pipeline), ("EKFr", ekf_rotation_pipeline),
                         ("EKFe", ekf_echo_pipeline), ("PF", pf_pipeline)):
         pl = make(run)
         t0 = time.perf_counter()

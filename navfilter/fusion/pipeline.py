@@ -265,33 +265,20 @@ class PipelineConfig:
     # map walls the fix matched) to the dead-reckoned start, so that the velocity comes from the
     # walls; it re-de-skews fix_iterations times with that velocity and fixes again, and needs
     # fix_min_walls map walls (else "rotation"). fix_motion_reinit: also when re-initialising
-    # (20 L-pool seeds: worse, look-alike fixes on the whole window). Not the default: since the
-    # relinearised de-skew (deskew_iterations) the L-pool is the same either way (20 seeds:
-    # 0.067 m, RMSE/PCRLB 1.28). Before it, over 20 seeds it took the L-pool EKF's steady RMSE
-    # from 0.213 to 0.068 m and the lawnmower's from 0.098 to 0.091 m, but the static one from
-    # 0.097 to 0.102 m (p95 0.183 → 0.202; tests/test_navigation.py's static run: 0.12 → 0.28 m from 15 s;
-    # bench/navigation.py runs it as "EKFk"). Not the bias: with the fix's gain on the
-    # accelerometer biases zeroed (a consider update) static is the same. The first fix is not
-    # overconfident (static velocity NEES 0.47 over its 12 kinematic seeds); seed 0's walls put
-    # vx 0.20 ± 0.14 m/s (1.4σ) on the still vehicle and x 0.4 m off at t_ref, and the
-    # along-pool x is seen again only ~10 s later (that static run's seeds 0–9 from 15 s: mean
-    # 0.168 m, rotation 0.142 m; the rotation fix fails the test's 0.2 m on seeds 4 and 5 too).
-    # As the default it also failed tests/test_live_e2e.py's emulated lawnmower (steady RMSE
-    # 0.259 m against 0.25, a 2.1 s gap in the estimates), though it takes the bundled demo
-    # logs' RMSE from 0.72 to 0.18 m (lawnmower) and 1.07 to 0.63 m (rotated map): their 40 s
-    # begin with a moving first fix. Tried and dropped: keeping the walls'
-    # velocity only where they constrain it (along an eigen-direction of the fix's posterior
-    # velocity covariance with σ > 0.1 m/s or > 0.5 × the prior's, condition the posterior on
-    # the dead-reckoned velocity there and give it back its prior variance, which also takes
-    # back the correlated position): it fires on static only (along the pool, σ 0.14 vs prior
-    # 0.34) and takes the static test from 0.32 to 0.19 m, but the 20-seed steady figures stay
-    # the kinematic fix's (static 0.102 m, p95 0.203; L-pool 0.068, RMSE/PCRLB 1.29; lawnmower
-    # 0.091) and the 15–30 s error is mixed (static seeds 0–11: better on 0, 8, 10, worse on
-    # 1, 2, 4, still worse than the rotation fix on most; L-pool seeds 2, 3 worse). Nor
-    # inflating each wall's R by σ0² (G u)(G u)ᵀ along those directions u (σ0 the prior's):
-    # static test 0.20 m (fails), 20-seed static steady 0.109 m (p95 0.198), L-pool and
-    # lawnmower unchanged (0.068 / 1.30, 0.091).
-    fix_motion: Literal["rotation", "kinematic"] = "rotation"
+    # (20 L-pool seeds: worse, look-alike fixes on the whole window). The default since the
+    # relinearised de-skew (deskew_iterations); 20 seeds each (bench/navigation.py, "EKFr" is the
+    # rotation fix), steady RMSE rotation → kinematic: lawnmower 0.097 → 0.091 m (resets 3 → 0),
+    # static 0.089 → 0.092 m (p95 0.179 → 0.194), L-pool 0.067 both, kidnap 0.068 both; the
+    # bundled demo logs 0.71 → 0.18 m (lawnmower: their 40 s begin with a moving first fix).
+    # Its first fix knows the along-pool velocity to ~0.2 m/s, so the position σ grows past
+    # output.max_sigma_m before the next end wall; the run config's converged_sigma_m (0.25)
+    # starts sending after that wall, as the rotation fix did (tests/test_live_e2e.py).
+    # Before the relinearised de-skew it failed tests/test_navigation.py's static run (0.28 m
+    # from 15 s against 0.2): seed 0's walls put vx 0.20 ± 0.14 m/s (1.4σ) on the still vehicle
+    # and x 0.4 m off at t_ref, and the along-pool x is seen again only ~10 s later. Tried and
+    # dropped then: keeping the walls' velocity only along the directions they constrain, and
+    # inflating each wall's R along the others (static 20 seeds 0.102 → 0.109 m).
+    fix_motion: Literal["rotation", "kinematic"] = "kinematic"
     fix_iterations: int = 2
     fix_min_walls: int = 3
     fix_motion_reinit: bool = False

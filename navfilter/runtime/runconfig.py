@@ -50,7 +50,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "initial": {"xy_m": None, "yaw_deg": None, "sigma_m": 1.0, "yaw_sigma_deg": 10.0},
     "filter": {"type": "ekf", "extractor": "robust", "particles": 5000, "seed": 0},
-    "output": {"rate_hz": 10.0, "odometry": False, "converged_sigma_m": 0.5, "max_sigma_m": 2.0,
+    "output": {"rate_hz": 10.0, "odometry": False, "converged_sigma_m": 0.25, "max_sigma_m": 2.0,
                "max_yaw_sigma_deg": 10.0,
                "roll_pitch_sigma_deg": 2.0},
     "record": {"enabled": True, "dir": "logs", "path": None, "flush_period_s": 0.5},
