@@ -1404,6 +1404,7 @@ class NavigationPipeline:
             return meas
         dt_s = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
         span_s = float(np.max(np.abs(dt_s)))
+        to_ref = rotation(float(self._track.at(t_ref)[0, 2])).T  # map → reference body frame
         motion = self.estimator.motion
         for _ in range(c.deskew_iterations):
             if not any(isinstance(m.model, DeskewedWall) for m in meas):
@@ -1414,11 +1415,10 @@ class NavigationPipeline:
             dv = aside.belief.x[_V] - sens.v0_mps
             if math.hypot(dv[0], dv[1]) * span_s <= c.deskew_relinearise_m:
                 break
-            # d_i += R(ψ_r)ᵀ Δv Δt_i: the same track with the posterior velocity.
-            yaw_ref = float(self._track.at(t_ref)[0, 2])
-            cy, sy = math.cos(yaw_ref), math.sin(yaw_ref)
+            # d_i += R(ψ_r)ᵀ Δv Δt_i: the same track with the posterior velocity (as the
+            # kinematic fix re-de-skews its window).
             deskew = deskew.copy()
-            deskew[:, :2] += np.outer(dt_s, [cy * dv[0] + sy * dv[1], -sy * dv[0] + cy * dv[1]])
+            deskew[:, :2] += np.outer(dt_s, to_ref @ dv)
             try:
                 ext2, _, sens2 = self._extract(scan, deskew, t_ref, again=True)
             except (SonarError, ValueError):
