@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from navfilter.fusion.features import inflate_extraction
+from navfilter.fusion.features import inflate_extraction, motion_floors
 from sonar.features import Extraction, WallFeature
 
 
@@ -64,3 +64,35 @@ def test_floors_add_up_and_are_validated() -> None:
         inflate_extraction(Extraction(walls=(dot,)), 0.0, 0.0, 0.0, 0.02).walls[0].cov, dot.cov)
     with pytest.raises(ValueError, match="noise floors"):
         inflate_extraction(Extraction(walls=(w,)), 0.0, 0.0, 0.0, -0.01)
+
+
+_FLOORS = dict(settled_velocity_sigma_mps=0.2, min_angle_scale=0.2, end_rest_sigma_m=0.007,
+               motion_speed_mps=0.3, motion_rate_rad_s=math.radians(10.0))
+
+
+def test_motion_floors_are_whole_while_the_velocity_is_uncertain() -> None:
+    d, a, e = motion_floors(0.03, math.radians(0.5), 0.02, velocity_sigma_mps=0.3,
+                            speed_mps=0.0, rate_rad_s=0.0, **_FLOORS)
+    assert (d, a, e) == pytest.approx((0.03, math.radians(0.5), 0.02))
+
+
+def test_motion_floors_shrink_with_the_velocity_sigma_and_grow_with_the_motion() -> None:
+    # σ_v = 0.02 m/s: u = 0.1, so σ_d = 3 mm, σ_α at its 0.2 share, σ_e the still vehicle's
+    d, a, e = motion_floors(0.03, math.radians(0.5), 0.02, velocity_sigma_mps=0.02,
+                            speed_mps=0.0, rate_rad_s=0.0, **_FLOORS)
+    assert (d, a, e) == pytest.approx((0.003, math.radians(0.1), 0.007))
+    # at the reference speed the along-wall floor is whole again; at the reference speed and
+    # rate together m² = 2: σ_e² = σ_rest² + 2 (σ_e⁰² − σ_rest²)
+    _, _, e1 = motion_floors(0.03, math.radians(0.5), 0.02, velocity_sigma_mps=0.02,
+                             speed_mps=0.3, rate_rad_s=0.0, **_FLOORS)
+    _, _, e2 = motion_floors(0.03, math.radians(0.5), 0.02, velocity_sigma_mps=0.02,
+                             speed_mps=0.3, rate_rad_s=math.radians(10.0), **_FLOORS)
+    assert e1 == pytest.approx(0.02)
+    assert e2 == pytest.approx(math.sqrt(0.007**2 + 2 * (0.02**2 - 0.007**2)))
+
+
+def test_motion_floors_off_when_no_settled_sigma() -> None:
+    d, a, e = motion_floors(0.03, math.radians(0.5), 0.02, velocity_sigma_mps=0.0,
+                            speed_mps=0.0, rate_rad_s=0.0,
+                            **{**_FLOORS, "settled_velocity_sigma_mps": 0.0})
+    assert (d, a, e) == pytest.approx((0.03, math.radians(0.5), 0.02))

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from imu.decode import AttitudeSample, DepthSample, ImuSample
+from navfilter.core.association import AssociationConfig
 from navfilter.core.measurement import Measurement, WallLine
 from navfilter.core.motion import ImuMotionNoise
 from navfilter.core.state import State, is_symmetric_pd
@@ -329,13 +330,18 @@ def test_relinearised_deskew_keeps_a_moving_first_fix_lpool() -> None:
     and the first sectors, de-skewed with it, give walls bent by up to 25° that the first-order
     velocity coupling cannot explain. De-skewed again with the velocity their update implies
     (``deskew_iterations``), the run is lost once instead of twice and back on track sooner:
-    RMSE from 30 s 0.14 m, without 1.55 m."""
+    RMSE from 30 s 0.14 m, without 1.55 m. Run with the constant noise floors and the 0.997
+    association gate it was written with: with the default motion floors
+    (``floor_settled_velocity_sigma_mps``) and the 0.9999 gate, the run without the
+    relinearisation is lost once too (RMSE 0.31 m; with it 0.17 m)."""
     run = lpool_run_9()
     out = {}
     for iterations in (2, 0):
         pl = make("ekf", run)
         pl.config = dataclasses.replace(pl.config, fix_motion="rotation",
-                                        deskew_iterations=iterations)
+                                        deskew_iterations=iterations,
+                                        floor_settled_velocity_sigma_mps=0.0,
+                                        association=AssociationConfig())
         out[iterations] = pl.run(run.events)
     res = out[2]
     assert_sane(res)

@@ -90,6 +90,7 @@ __all__ = [
     "compass_measurement",
     "depth_measurement",
     "inflate_extraction",
+    "motion_floors",
     "stamp_extraction",
 ]
 
@@ -141,6 +142,35 @@ def inflate_extraction(
     corners = tuple(dataclasses.replace(c, cov=np.asarray(c.cov, dtype=np.float64) + add_c)
                     for c in ext.corners)
     return dataclasses.replace(ext, walls=walls, corners=corners)
+
+
+def motion_floors(
+    wall_sigma_m: float, wall_sigma_rad: float, wall_end_sigma_m: float, *,
+    velocity_sigma_mps: float, speed_mps: float, rate_rad_s: float,
+    settled_velocity_sigma_mps: float, min_angle_scale: float, end_rest_sigma_m: float,
+    motion_speed_mps: float, motion_rate_rad_s: float,
+) -> tuple[float, float, float]:
+    """The floors ``(σ_d, σ_α, σ_e)`` of one sector's walls for :func:`inflate_extraction`, from
+    how well the velocity is known and how much the vehicle moved during the sector::
+
+        u   = min(1, σ_v / σ_settled)                     (1 when σ_settled = 0)
+        σ_d = u σ_d⁰,    σ_α = max(u, u_min) σ_α⁰
+        m²  = (|v| / v_m)² + (ψ̇ / ψ̇_m)²
+        σ_e = max(u σ_e⁰, √(σ_rest² + (σ_e⁰² − σ_rest²) m²))
+
+    ``σ_v`` (m/s) the belief's largest velocity standard deviation, ``|v|`` its speed (m/s),
+    ``ψ̇`` the sector's mean yaw rate (rad/s). While the velocity is uncertain (a first fix on
+    the move, a reset) the floors are whole: the de-skew and the velocity coupling ``G`` are
+    linearised about a velocity off by tenths of m/s. Once it is known they shrink to what the
+    walls show against the truth, and the along-wall floor, the de-skew's own error, grows with
+    the motion it undoes: σ_rest for a still vehicle, σ_e⁰ at ``v_m`` or ``ψ̇_m``.
+    """
+    u = 1.0 if settled_velocity_sigma_mps <= 0 else min(
+        1.0, velocity_sigma_mps / settled_velocity_sigma_mps)
+    m2 = (speed_mps / motion_speed_mps) ** 2 + (rate_rad_s / motion_rate_rad_s) ** 2
+    end = math.sqrt(end_rest_sigma_m**2 + max(wall_end_sigma_m**2 - end_rest_sigma_m**2, 0.0) * m2)
+    return (u * wall_sigma_m, max(u, min_angle_scale) * wall_sigma_rad,
+            max(u * wall_end_sigma_m, end))
 
 
 def _end_floor(normal_rad: float, endpoints_m: NDArray[np.float64], sigma_m: float

@@ -133,6 +133,7 @@ from navfilter.fusion.features import (
     compass_measurement,
     depth_measurement,
     inflate_extraction,
+    motion_floors,
     stamp_extraction,
 )
 from navfilter.fusion.gyrobias import GyroBiasConfig, GyroBiasTracker
@@ -190,7 +191,11 @@ class PipelineConfig:
     lines: LineConfig = field(default_factory=lambda: LineConfig(max_gap_m=1.5, min_inliers=7))
     paper: PaperConfig = field(default_factory=PaperConfig)
     posefix: PoseFixConfig = field(default_factory=PoseFixConfig)
-    association: AssociationConfig = field(default_factory=AssociationConfig)
+    # The association's χ² gate at 0.9999, not 0.997: with the walls' noise no longer padded by
+    # the floors, a turn's few centimetres of dead-reckoning error left a y wall of the L-pool out
+    # of the 0.997 gate and the estimate drifted 0.75 m before the next one came in (seed 14).
+    association: AssociationConfig = field(
+        default_factory=lambda: AssociationConfig(gate_probability=0.9999))
     init: InitConfig = field(default_factory=lambda: InitConfig(velocity_sigma_mps=0.3))
     speed_of_sound_m_s: float = 1500.0
     # Sonar sectors and de-skew.
@@ -219,6 +224,21 @@ class PipelineConfig:
     wall_sigma_rad: float = math.radians(0.5)
     corner_sigma_m: float = 0.03
     wall_end_sigma_m: float = 0.02
+    # Those are the floors while the velocity is uncertain (σ_v ≥ floor_settled_velocity_sigma_mps):
+    # measured against the truth after 30 s the walls are far better (still: d 0.016 m rms,
+    # angle 0.22°; lawnmower: 0.011 m, 0.83°) and the EKF's NEES was 0.8–1.3 against its band
+    # [2.02, 4.16]. Below it wall_sigma_m shrinks with σ_v, wall_sigma_rad too down to
+    # floor_min_angle_scale of itself, and the along-wall floor follows the motion the de-skew
+    # undoes: wall_end_rest_sigma_m still, wall_end_sigma_m at floor_speed_mps or
+    # floor_rate_rad_s (features.motion_floors). Without the motion term the figure-eight in the
+    # L-pool (up to 14.5°/s) had NEES 4.5; with whole floors until σ_v is known, no run lost.
+    # 0 turns it off (constant floors). 20 seeds each (bench/navigation.py), NEES before →
+    # after: static 0.90 → 2.17, lawnmower 1.34 → 2.34, L-pool 2.29 → 3.91, kidnap 0.79 → 3.92.
+    floor_settled_velocity_sigma_mps: float = 0.2
+    floor_min_angle_scale: float = 0.2
+    wall_end_rest_sigma_m: float = 0.007
+    floor_speed_mps: float = 0.3
+    floor_rate_rad_s: float = math.radians(10.0)
     # Autopilot measurements.
     compass_period_s: float = 0.2
     compass_sigma_rad: float = math.radians(0.5)
@@ -309,7 +329,8 @@ class PipelineConfig:
                     "track_s", "max_input_hold_s", "max_time_jump_s", "max_accel_mps2",
                     "max_yaw_rate_rad_s", "max_speed_mps", "lost_after_s", "lost_nis_per_dof",
                     "pf_fixed_sigma_m", "pf_unfixed_sigma_m", "speed_of_sound_m_s",
-                    "heading_offset_sigma_rad", "initial_sigma_m", "initial_yaw_sigma_rad")
+                    "heading_offset_sigma_rad", "initial_sigma_m", "initial_yaw_sigma_rad",
+                    "floor_speed_mps", "floor_rate_rad_s")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -317,6 +338,8 @@ class PipelineConfig:
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
                         "corner_sigma_m", "wall_end_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
+                        "floor_settled_velocity_sigma_mps", "floor_min_angle_scale",
+                        "wall_end_rest_sigma_m",
                         "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps", "deskew_relinearise_m")
         for name in non_negative:
             v = getattr(self, name)
@@ -1458,12 +1481,30 @@ class NavigationPipeline:
             # walls that the refit may have dropped.
             ext = dataclasses.replace(ext, walls=walls, corners=())
             sens = _Sensitivity(deskew_velocity(deskew, dt_pings, yaw_ref), gs)
-        ext = inflate_extraction(stamp_extraction(ext, t_ref), c.wall_sigma_m, c.wall_sigma_rad,
-                                 c.corner_sigma_m, c.wall_end_sigma_m)
+        ext = inflate_extraction(stamp_extraction(ext, t_ref), *self._floors(scan, deskew))
         if again and self.extractions:
             self.extractions.pop()
         self.extractions.append((t_ref, ext))
         return ext, echoes, sens
+
+    def _floors(self, scan: Scan, deskew: NDArray[np.float64]
+                ) -> tuple[float, float, float, float]:
+        """The sector's noise floors ``(σ_d, σ_α, σ_corner, σ_e)`` (features.motion_floors; the
+        configured ones when ``floor_settled_velocity_sigma_mps`` is 0)."""
+        c = self.config
+        if c.floor_settled_velocity_sigma_mps <= 0:
+            return c.wall_sigma_m, c.wall_sigma_rad, c.corner_sigma_m, c.wall_end_sigma_m
+        b = self.estimator.belief
+        span_s = float(scan.t_ns[-1] - scan.t_ns[0]) * 1e-9
+        rate = float(np.ptp(deskew[:, 2])) / span_s if span_s > 0 else 0.0
+        d, a, e = motion_floors(
+            c.wall_sigma_m, c.wall_sigma_rad, c.wall_end_sigma_m,
+            velocity_sigma_mps=max(b.std(State.VX), b.std(State.VY)),
+            speed_mps=math.hypot(b.x[State.VX], b.x[State.VY]), rate_rad_s=rate,
+            settled_velocity_sigma_mps=c.floor_settled_velocity_sigma_mps,
+            min_angle_scale=c.floor_min_angle_scale, end_rest_sigma_m=c.wall_end_rest_sigma_m,
+            motion_speed_mps=c.floor_speed_mps, motion_rate_rad_s=c.floor_rate_rad_s)
+        return d, a, c.corner_sigma_m, e
 
     def _refit_walls(
         self, ext: Extraction, echoes: NDArray[np.float64], dt_s: NDArray[np.float64],
