@@ -29,6 +29,9 @@ correlated from echo to echo and does not average down with the number of points
 constant floor ``diag(σ_d², σ_α²)`` it is modelled as independent normal offsets of σ ``σ_e`` at
 the wall's two end points, which gives the angle a floor ``√2 σ_e / L`` that falls with the
 wall's length ``L``: a short wall close by says less about the heading than a long one.
+The pipeline sizes the floors per sector by :func:`motion_floors`: whole while the velocity is
+uncertain, then shrinking to what the walls show, with the along-wall part following the motion
+that the de-skew undoes.
 
 De-skew and velocity
 --------------------
