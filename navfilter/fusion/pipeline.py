@@ -231,7 +231,7 @@ class PipelineConfig:
     # floor_min_angle_scale of itself, and the along-wall floor follows the motion the de-skew
     # undoes: wall_end_rest_sigma_m still, wall_end_sigma_m at floor_speed_mps or
     # floor_rate_rad_s (features.motion_floors). Without the motion term the figure-eight in the
-    # L-pool (up to 14.5°/s) had NEES 4.5; with whole floors until σ_v is known, no run lost.
+    # L-pool (up to 14.5°/s) had NEES 4.4–4.5; with whole floors until σ_v is known, no run lost.
     # 0 turns it off (constant floors). 20 seeds each (bench/navigation.py), NEES before →
     # after: static 0.90 → 2.17, lawnmower 1.34 → 2.34, L-pool 2.29 → 3.91, kidnap 0.79 → 3.92.
     floor_settled_velocity_sigma_mps: float = 0.2
