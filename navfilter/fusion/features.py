@@ -156,7 +156,7 @@ def motion_floors(
     """The floors ``(σ_d, σ_α, σ_e)`` of one sector's walls for :func:`inflate_extraction`, from
     how well the velocity is known and how much the vehicle moved during the sector::
 
-        u   = min(1, σ_v / σ_settled)                     (1 when σ_settled = 0)
+        u   = min(1, σ_v / σ_settled)
         σ_d = u σ_d⁰,    σ_α = max(u, u_min) σ_α⁰
         m²  = (|v| / v_m)² + (ψ̇ / ψ̇_m)²
         σ_e = max(u σ_e⁰, √(σ_rest² + (σ_e⁰² − σ_rest²) m²))
@@ -167,9 +167,11 @@ def motion_floors(
     linearised about a velocity off by tenths of m/s. Once it is known they shrink to what the
     walls show against the truth, and the along-wall floor, the de-skew's own error, grows with
     the motion it undoes: σ_rest for a still vehicle, σ_e⁰ at ``v_m`` or ``ψ̇_m``.
+    ``σ_settled = 0`` turns it off: the constant floors ``(σ_d⁰, σ_α⁰, σ_e⁰)``.
     """
-    u = 1.0 if settled_velocity_sigma_mps <= 0 else min(
-        1.0, velocity_sigma_mps / settled_velocity_sigma_mps)
+    if settled_velocity_sigma_mps <= 0:
+        return wall_sigma_m, wall_sigma_rad, wall_end_sigma_m
+    u = min(1.0, velocity_sigma_mps / settled_velocity_sigma_mps)
     m2 = (speed_mps / motion_speed_mps) ** 2 + (rate_rad_s / motion_rate_rad_s) ** 2
     end = math.sqrt(end_rest_sigma_m**2 + max(wall_end_sigma_m**2 - end_rest_sigma_m**2, 0.0) * m2)
     return (u * wall_sigma_m, max(u, min_angle_scale) * wall_sigma_rad,

@@ -1492,8 +1492,6 @@ class NavigationPipeline:
         """The sector's noise floors ``(σ_d, σ_α, σ_corner, σ_e)`` (features.motion_floors; the
         configured ones when ``floor_settled_velocity_sigma_mps`` is 0)."""
         c = self.config
-        if c.floor_settled_velocity_sigma_mps <= 0:
-            return c.wall_sigma_m, c.wall_sigma_rad, c.corner_sigma_m, c.wall_end_sigma_m
         b = self.estimator.belief
         span_s = float(scan.t_ns[-1] - scan.t_ns[0]) * 1e-9
         rate = float(np.ptp(deskew[:, 2])) / span_s if span_s > 0 else 0.0
