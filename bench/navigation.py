@@ -17,7 +17,9 @@ scenario and filter it prints, pooled over the seeds:
 - time to first fix (median and worst over the seeds), runs that never fixed, diverged runs
   (final error > 1 m), resets; for the kidnap the time after the jump until the error stays below
   0.3 m, in sonar turns;
-- runtime per run and the multiple of real time.
+- runtime per run and the multiple of real time;
+- what the NEES is made of: per state (x, y, ψ, vx, vy), the mean of ``(error / σ)²`` over the
+  steady times (1 when the filter's σ of that state is honest, below 1 when it is too wide).
 
 "EKF" is the EKF on the walls the robust extractor fits on 100-grad sectors (de-skewed,
 velocity-coupled; the default kinematic first fix: the fix window's walls at their own times give
@@ -149,6 +151,11 @@ def pf_pipeline(run: SimulatedRun, n_particles: int = 5000) -> NavigationPipelin
         range_m=sc.sonar.range_m)
 
 
+CALIBRATED = (State.X, State.Y, State.YAW, State.VX, State.VY)
+"""States whose normalised squared errors the bench reports one by one (1 on average when
+the filter's σ of that state is honest)."""
+
+
 @dataclass
 class FilterRun:
     """What one filter did on one seed, on the evaluation grid."""
@@ -164,6 +171,8 @@ class FilterRun:
     resets: int
     recovery_s: float | None = None
     counters: dict[str, int] = field(default_factory=dict)
+    z2: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, len(CALIBRATED))))
+    """Per evaluation time, ``(e_j / σ_j)²`` for the states of :data:`CALIBRATED`."""
 
 
 def _on_grid(res: RunResult, grid: NDArray[np.int64]
@@ -199,6 +208,12 @@ def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
     e3 = np.column_stack([xs[:, :2] - truth[:, :2], yaw_err])
     v = nees(e3, Ps[:, POSE][:, :, POSE], angular=(False, False, True))
     v[~np.isfinite(err)] = np.nan
+    kin = [run.truth.kinematics(int(t)) for t in t_out]
+    e5 = np.column_stack([e3, xs[:, State.VX] - [k.vx_mps for k in kin],
+                          xs[:, State.VY] - [k.vy_mps for k in kin]])
+    var = Ps[:, list(CALIBRATED), list(CALIBRATED)]
+    z2 = e5**2 / var
+    z2[~np.isfinite(err)] = np.nan
     bt, bB = bound
     bi = np.clip(np.searchsorted(bt, grid, side="right") - 1, 0, len(bt) - 1)
     bound_m2 = bB[bi, 0, 0] + bB[bi, 1, 1]
@@ -209,7 +224,7 @@ def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
                             int(run.truth.jumps_ns[0]))
     return FilterRun(grid, err, yaw_err, v, bound_m2, ff, runtime_s,
                      (run.t1_ns - run.t0_ns) / NS, int(res.counters.get("resets", 0)), rec,
-                     res.counters)
+                     res.counters, z2)
 
 
 def scenario_bound(run: SimulatedRun) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
@@ -308,6 +323,12 @@ def summarise(name: str, label: str, runs: list[FilterRun], steady_s: float) -> 
             f"{_fmt(avail * 100, '.0f')}% of steady time, no fix at end {unfixed_end} | diverged {diverged} "
             f"resets {resets} | {rt:.1f} s/run ({dur / rt:.0f}× real time)")
     print(line)
+    z2 = np.concatenate([r.z2 for r in runs])[st]
+    if len(z2):
+        # What the NEES is made of: per state, the mean (error / σ)² over the steady times.
+        parts = " ".join(f"{State(j).name.lower()} {float(np.mean(z2[:, i])):.2f}"
+                         for i, j in enumerate(CALIBRATED))
+        print(f"{'':12s} {label:3s} steady (error/σ)² per state, 1 when σ is honest: {parts}")
     if name == "kidnap":
         turn_s = get_scenario("kidnap").turn_period_s
         recs = [r.recovery_s for r in runs]
