@@ -251,6 +251,29 @@ def corrupt(run: SimulatedRun) -> list[object]:
     return out
 
 
+@pytest.mark.parametrize("midpoint, lag_ms", [(True, 0.0), (False, 10.0)])
+def test_a_starting_turn_does_not_lag_the_yaw(midpoint: bool, lag_ms: float) -> None:
+    """A turn that starts at 0.2 rad/s² for 2 s, IMU at 50 Hz, no compass after the first
+    sample: the dead-reckoned yaw is 0.4 rad. Held at each sample (a zero-order hold) the rate
+    leaves it ψ̇ Δt / 2 = 4 mrad behind (10 ms at 0.4 rad/s); held at the extrapolated midpoint,
+    within 0.2 mrad (the first step only)."""
+    alpha, dt_ns = 0.2, NS // 50
+    cfg = PipelineConfig(POOL_25X7, compass_period_s=1000.0, gyro_bias=None,
+                         input_midpoint=midpoint)
+    pl = NavigationPipeline.with_ekf(cfg, NOISE)
+    events: list[object] = [AttitudeSample(0, 0.0, 0.0, 0.0)]
+    for k in range(1, 101):
+        t = k * dt_ns
+        events.append(ImuSample(t, np.array([0.0, 0.0, -9.80665]),
+                                np.array([0.0, 0.0, alpha * t / NS])))
+    pl.run(events)
+    b = pl.belief()
+    assert b is not None and b.t_ns == 100 * dt_ns
+    yaw_true = 0.5 * alpha * 2.0**2
+    rate = alpha * 2.0
+    assert abs(b.x[State.YAW] - (yaw_true - rate * lag_ms * 1e-3)) < 2e-4, b.x[State.YAW]
+
+
 @pytest.mark.parametrize("kind", ["ekf", "pf"])
 def test_bad_input_counted_and_survived(kind: str) -> None:
     run = static_run(3, duration_s=55.0)

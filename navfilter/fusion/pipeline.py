@@ -24,6 +24,11 @@ Per event (in order)
    :func:`~navfilter.core.motion.euler_yaw_rate`); without an IMU stream the ATTITUDE rates give
    the heading rate with zero acceleration. The input is held until the next one, at most
    ``max_input_hold_s`` (then zero: a stale acceleration must not integrate through a gap).
+   With ``input_midpoint`` an IMU input is held at the interval's midpoint extrapolated from the
+   last two samples, ``u_k + (u_k − u_{k−1}) / 2``: held at ``u_k`` itself (a zero-order hold)
+   the rate loses ``½ ψ̈ Δt²`` per step while a turn starts, so the yaw lags ``ψ̇ Δt / 2`` (10 ms
+   at 50 Hz) for as long as the turn lasts. Summed over the steps the extrapolation adds only
+   ``(u_k − u_0) Δt / 2``, so the integrated noise is the zero-order hold's.
    Inputs that are not finite or absurd (``max_accel_mps2``, ``max_yaw_rate_rad_s``) are dropped
    and counted.
 2. Measurements at the event's time: the compass (ATTITUDE yaw, every ``compass_period_s``), the
@@ -179,7 +184,8 @@ class PipelineConfig:
     ``fix_sigma_rad`` and, before the first fix, the blur of a vehicle moving up to
     ``fix_speed_mps`` during the window); the autopilot measurements (periods, ``σ``,
     ``heading_offset_sigma_rad`` the prior on the compass offset); time handling (reorder window,
-    history and pose-track lengths, input hold, predict/snapshot/output periods, time jumps);
+    history and pose-track lengths, input hold and ``input_midpoint``, predict/snapshot/output
+    periods, time jumps);
     plausibility and health (input and speed limits, when the pipeline is lost); the EKF's echo
     mode and the particle filter's options.
     """
@@ -251,6 +257,10 @@ class PipelineConfig:
     history_s: float = 6.0
     track_s: float = 15.0
     max_input_hold_s: float = 0.5
+    # Measured on 20 seeds (bench EKF): the yaw's mean error in the lawnmower's 10–20 °/s turns
+    # −0.151° → −0.065°; the L-pool's yaw (error/σ)² 2.70 → 1.85 and NEES 3.91 → 3.05 (4.09 →
+    # 3.14 on seeds 20–39); RMSE unchanged.
+    input_midpoint: bool = True
     predict_period_s: float = 0.0
     snapshot_period_s: float = 0.0
     output_period_s: float = 0.0
@@ -562,6 +572,7 @@ class NavigationPipeline:
         self._acc = InputAccumulator(0, self._acc_hold_ns)
         self._att: AttitudeSample | None = None
         self._last_imu_ns: int | None = None
+        self._prev_in: tuple[int, float, float, float] | None = None
         self._last_compass_ns: int | None = None
         self._last_depth_ns: int | None = None
         self._last_depth_m: float | None = None
@@ -809,6 +820,13 @@ class NavigationPipeline:
         rate = self._unbiased_rate(t, euler_yaw_rate(att.roll_rad, att.pitch_rad, gy, gz))
         ax, ay = levelled_accel(fx, fy, fz, att.roll_rad, att.pitch_rad)
         plausible = self._plausible(ax, ay, rate)
+        if plausible and self.config.input_midpoint:
+            prev = self._prev_in
+            self._prev_in = (t, ax, ay, rate)
+            if prev is not None and t - prev[0] <= self._acc_hold_ns:
+                # Held over the coming interval: its midpoint, extrapolated (module docstring).
+                ax, ay = 1.5 * ax - 0.5 * prev[1], 1.5 * ay - 0.5 * prev[2]
+                rate = 1.5 * rate - 0.5 * prev[3]
         if self._idle(t):
             if plausible:
                 self._acc.hold_values(ax, ay, rate, 0.0, t)
