@@ -202,13 +202,13 @@ def evaluate(run: SimulatedRun, res: RunResult, runtime_s: float,
     # Each output is compared with the truth at its own time: the particle filter outputs every
     # 0.25 s, and against the grid time a 0.25 s old output of a vehicle turning at 14°/s is
     # 3.6° and, at 0.3 m/s, 7.5 cm off by age alone (its covariance does not claim the present).
-    truth = np.array([run.truth_xy_yaw(int(t)) for t in t_out])
+    kin = [run.truth.kinematics(int(t)) for t in t_out]
+    truth = np.array([[k.x_m, k.y_m, k.yaw_rad] for k in kin]).reshape(-1, 3)
     err = horizontal_errors(xs[:, :2], truth[:, :2])
     yaw_err = np.asarray(wrap_angle(xs[:, State.YAW] - truth[:, 2]))
     e3 = np.column_stack([xs[:, :2] - truth[:, :2], yaw_err])
     v = nees(e3, Ps[:, POSE][:, :, POSE], angular=(False, False, True))
     v[~np.isfinite(err)] = np.nan
-    kin = [run.truth.kinematics(int(t)) for t in t_out]
     e5 = np.column_stack([e3, xs[:, State.VX] - [k.vx_mps for k in kin],
                           xs[:, State.VY] - [k.vy_mps for k in kin]])
     var = Ps[:, list(CALIBRATED), list(CALIBRATED)]
