@@ -388,6 +388,30 @@ def test_depth_update_matches_the_kalman_update(r: float) -> None:
     assert pf.last_stages == (1 if r > 0.05 else pytest.approx(3, abs=1))
 
 
+def test_resample_move_keeps_the_kalman_posterior() -> None:
+    """Ten depth readings (r = 5 cm against a 20 cm prior), each followed by a resampling
+    (threshold 1). Roughening adds its h² = 4 % of variance every time, which the next readings
+    only partly undo; the Metropolis–Hastings move (``move_kernel``) aims at the posterior itself,
+    so the cloud keeps the Kalman variance, and it still separates the resampled duplicates."""
+    r, z, n = 0.05, 1.3, 20_000
+    ratio, unique = {}, {}
+    for mk in (0.0, 0.5):
+        prior = _gaussian_pf(n, 21).belief
+        pf = ParticleEstimator(ImuDrivenPlanar(), n, np.random.default_rng(21), belief=prior,
+                               resample_threshold=1.0, move_kernel=mk)
+        for _ in range(10):
+            m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 1e6)
+            assert pf.update(m).accepted
+        kalman_var = 1.0 / (1.0 / prior.P[State.Z, State.Z] + 10 / r**2)
+        ratio[mk] = pf.belief.P[State.Z, State.Z] / kalman_var
+        unique[mk] = len(np.unique(pf.particles[:, State.Z]))
+        assert pf.counters["resamples"] >= 10
+    assert 0.9 < ratio[0.5] < 1.1
+    assert ratio[0.0] > 1.15  # roughening widened it (measured 1.23; the move 1.00)
+    assert unique[0.5] > 0.5 * n
+    assert pf.counters["moves_accepted"] > 5 * n
+
+
 def test_compass_update_and_gate() -> None:
     pf = _gaussian_pf(20_000, 14)
     model = CompassHeading(map_heading_rad=math.radians(30.0))

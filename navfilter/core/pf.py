@@ -81,6 +81,17 @@ After resampling the copies are *roughened* (the regularised PF of Musso, Oudjan
   position–velocity correlation carries the tracking when a wall is out of range.
 * ``f`` the floors (2 mm, 0.05°, 1 mm/s) that keep duplicates apart in a collapsed cloud.
 
+Roughening widens the cloud by ``h²`` at every resampling, and between two sightings of an end
+wall that widening is all the velocity sees: the converged cloud came out 2–4× too wide in σ in
+every state. With ``move_kernel > 0``, a converged cloud (position σ below ``shrink_std_m``) is
+instead *moved* after resampling (resample-move, Gilks & Berzuini 2001): each particle proposes
+``x' = x + L ε`` with the capped kernel above at width ``move_kernel`` and accepts it with
+probability ``min(1, π(x') p(z | x') / (π(x) p(z | x)))``, ``π`` the Gaussian of the cloud before
+the update and ``p(z | x)`` the update's likelihood (between progressive stages, its part applied
+so far). The move leaves that posterior unchanged instead of widening it, so duplicates separate
+without the posterior growing; a cloud still spread over modes (global localisation, injection)
+keeps the roughening, as a single Gaussian ``π`` would pull its modes together.
+
 Recovery (augmented MCL, Thrun et al., *Probabilistic Robotics* §8.3.5)
 -----------------------------------------------------------------------
 Each echo update measures how well the cloud explains the scan, as the weighted mean of the
@@ -158,7 +169,7 @@ _COUNTERS = (
     "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
     "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
     "echo_updates", "echo_rejected", "rejected_points", "rejected_particles", "resamples",
-    "injections", "injected_particles", "stages", "implausible_particles",
+    "injections", "injected_particles", "stages", "implausible_particles", "moves_accepted",
 )
 _COV_FLOOR = 1e-12
 """Diagonal added to the belief's covariance (units² of each state): keeps a collapsed cloud SPD."""
@@ -336,6 +347,9 @@ class ParticleEstimator:
         many particles (drawn by weight) it is evaluated on.
     max_particle_speed_mps, max_accel_bias_mps2
         Bounds of the plausible state space (see "Plausible states").
+    move_kernel
+        Kernel width ``h`` of the Metropolis–Hastings move that replaces the roughening of a
+        converged cloud (see "Resampling"); 0 keeps the roughening everywhere.
     max_accel_mps2, max_rate_rad_s, max_vz_mps
         Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
         input, as :class:`~navfilter.core.ekf.EkfEstimator` does.
@@ -368,6 +382,7 @@ class ParticleEstimator:
         max_accel_mps2: float = 50.0,
         max_rate_rad_s: float = 10.0,
         max_vz_mps: float = 10.0,
+        move_kernel: float = 0.5,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
@@ -432,8 +447,12 @@ class ParticleEstimator:
         self.max_accel_bias_mps2 = float(max_accel_bias_mps2)
         self.max_rate_rad_s = float(max_rate_rad_s)
         self.max_vz_mps = float(max_vz_mps)
+        if not (math.isfinite(move_kernel) and move_kernel >= 0):
+            raise ValueError(f"move_kernel must be ≥ 0, got {move_kernel!r}")
+        self.move_kernel = float(move_kernel)
         self.last_stages = 0
         """Progressive-correction stages of the last update."""
+        self._last_ll = np.zeros(0)  # log-likelihood of the particles after the last update
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._x = np.zeros((0, DIM))
         self._logw = np.zeros(0)
@@ -837,10 +856,12 @@ class ParticleEstimator:
             return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
                                 y, S, nis)
         ll = np.asarray(model.log_likelihood(z, R, self._x), dtype=np.float64)
-        if not self._progressive(ll, lambda x: np.asarray(model.log_likelihood(z, R, x))):
+        prior = self._move_prior()
+        evaluate = lambda x: np.asarray(model.log_likelihood(z, R, x))  # noqa: E731
+        if not self._progressive(ll, evaluate, prior):
             return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
                                 y, S, nis)
-        self._maybe_resample()
+        self._maybe_resample(None if prior is None else (evaluate, prior))
         self._counters["accepted"] += 1
         return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
 
@@ -891,8 +912,9 @@ class ParticleEstimator:
             self._counters["injections"] += 1
             self._counters["injected_particles"] += injected
             self._changed()
+        prior = None if injected else self._move_prior()
         self._pending_injection = 0
-        if not self._progressive(ll, lambda x: field.log_likelihood(pts, x)):
+        if not self._progressive(ll, lambda x: field.log_likelihood(pts, x), prior):
             self._counters["echo_rejected"] += 1
             return UpdateReport(t_ns, "echoes", False, "no particle has a finite likelihood",
                                 empty_y, empty_s, math.nan)
@@ -909,7 +931,8 @@ class ParticleEstimator:
                 frac = 0.0
         self._pending_injection = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
         ess = self.ess
-        resampled = self._maybe_resample()
+        resampled = self._maybe_resample(
+            None if prior is None else (lambda x: field.log_likelihood(pts, x), prior))
         reason = (f"{len(pts)} points, per-point likelihood {w_avg:.3g}, w_fast/w_slow "
                   f"{self.w_fast / self.w_slow if self.w_slow > 0 else math.nan:.3f}, ESS {ess:.0f}"
                   f"{f', {self.last_stages} stages' if self.last_stages > 1 else ''}"
@@ -938,7 +961,9 @@ class ParticleEstimator:
         return float(np.mean(np.exp(np.mean(best, axis=1))))
 
     def _progressive(self, ll: NDArray[np.float64],
-                     evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> bool:
+                     evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                     prior: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+                     ) -> bool:
         """Apply the log-likelihood ``ll`` (of the current particles) by progressive correction:
         in stages ``ℓ += β_s ll``, ``Σ β_s = 1``, each ``β_s`` the largest that keeps the ESS at
         or above ``progressive_ess · N``, with a resampling and roughening between stages and
@@ -959,10 +984,14 @@ class ParticleEstimator:
             remaining -= beta
             if remaining <= 1e-9:
                 break
-            self._resample_roughen(len(self._x), self.stage_roughening, stage=True)
+            if prior is not None:
+                self._resample_move(len(self._x), evaluate, prior, ll, 1.0 - remaining)
+            else:
+                self._resample_roughen(len(self._x), self.stage_roughening, stage=True)
             ll = np.asarray(evaluate(self._x), dtype=np.float64)
             ll = np.where(np.isnan(ll), -np.inf, ll)
         self._counters["stages"] += self.last_stages
+        self._last_ll = ll
         return True
 
     def _largest_beta(self, ll: NDArray[np.float64], remaining: float) -> float:
@@ -1009,9 +1038,22 @@ class ParticleEstimator:
 
     # Resampling ----------------------------------------------------------------------------
 
-    def _maybe_resample(self) -> bool:
-        """Resample (and roughen) when the ESS is low; a cloud larger than ``n_particles`` is
-        resampled down to it as soon as it has converged."""
+    def _move_prior(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """``(mean, inverse covariance)`` of the cloud before an update, for the move step; None
+        when moves are off or the cloud is not one converged mode."""
+        if self.move_kernel <= 0 or len(self._x) > self.n_particles:
+            return None
+        b = self.belief
+        if max(b.std(State.X), b.std(State.Y)) > self.shrink_std_m:
+            return None
+        cov = np.array(b.P) + np.diag(self.jitter_floor**2 + 1e-12)
+        return np.array(b.x), np.asarray(np.linalg.inv(cov), dtype=np.float64)
+
+    def _maybe_resample(self, move: tuple[Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                                          tuple[NDArray[np.float64], NDArray[np.float64]]]
+                        | None = None) -> bool:
+        """Resample (and roughen, or move) when the ESS is low; a cloud larger than
+        ``n_particles`` is resampled down to it as soon as it has converged."""
         n = len(self._x)
         target = n
         if n > self.n_particles:
@@ -1021,8 +1063,51 @@ class ParticleEstimator:
                 target = self.n_particles
         if target == n and self.ess >= self.resample_threshold * n:
             return False
-        self._resample_roughen(target)
+        if move is not None and target == n:
+            self._resample_move(n, *move, self._last_ll)
+        else:
+            self._resample_roughen(target)
         return True
+
+    def _resample_move(self, n: int, evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                       prior: tuple[NDArray[np.float64], NDArray[np.float64]],
+                       ll: NDArray[np.float64], beta: float = 1.0) -> None:
+        """Systematic resampling, then one Metropolis–Hastings move per particle (resample-move,
+        Gilks & Berzuini 2001) aimed at ``π(x) p(z | x)``, ``π`` the Gaussian of the cloud before
+        the update and ``β ll`` the update's log-likelihood of the particles as they stand
+        (``β < 1`` between progressive stages, ``evaluate`` its full value): the proposal is the
+        roughening kernel (width ``move_kernel``), so duplicates separate without widening the
+        posterior as roughening does."""
+        idx = systematic_resample(np.exp(self._logw), n, self.rng)
+        x = self._x[idx]
+        _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
+        L = _sqrt_psd(self._kernel(cov, self.move_kernel) + np.diag(self.jitter_floor**2))
+        prop = wrap_state(x + _matmul_rows(self.rng.standard_normal(x.shape), L.T))
+        mean, icov = prior
+
+        def log_prior(z: NDArray[np.float64]) -> NDArray[np.float64]:
+            e = z - mean
+            e[:, _ANG] = wrap_angle(e[:, _ANG])
+            return np.asarray(-0.5 * np.einsum("ni,ij,nj->n", e, icov, e))
+
+        log_a = beta * (np.asarray(evaluate(prop)) - ll[idx]) + log_prior(prop) - log_prior(x)
+        accept = np.log(self.rng.random(n)) < np.where(np.isnan(log_a), -np.inf, log_a)
+        x[accept] = prop[accept]
+        self._x = x
+        self._logw = np.full(n, -math.log(n))
+        self._counters["resamples"] += 1
+        self._counters["moves_accepted"] += int(np.count_nonzero(accept))
+        self._changed()
+
+    def _kernel(self, cov: NDArray[np.float64], h: float) -> NDArray[np.float64]:
+        """``h² D Ĉ D``: the cloud's covariance ``Ĉ`` scaled by ``h`` with each state's width capped
+        at ``jitter_cap`` (``D`` keeps the correlations): the covariance of a cloud still spread
+        over the pool measures the distance between its modes, not their width, and an uncapped
+        kernel would smear the modes into each other."""
+        width = h * np.sqrt(np.diag(cov))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = np.where(width > self.jitter_cap, self.jitter_cap / width, 1.0)
+        return np.asarray(h**2 * cov * np.outer(d, d))
 
     def _resample_roughen(self, n: int, h: float | None = None, stage: bool = False) -> None:
         """Systematic resampling to ``n`` equally weighted particles, then roughening with the
@@ -1031,13 +1116,7 @@ class ParticleEstimator:
         idx = systematic_resample(np.exp(self._logw), n, self.rng)
         x = self._x[idx]
         _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
-        # Cap each state's kernel width (D Ĉ D keeps the correlations): the covariance of a
-        # cloud still spread over the pool measures the distance between its modes, not their
-        # width, and an uncapped kernel would smear the modes into each other.
-        width = h * np.sqrt(np.diag(cov))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d = np.where(width > self.jitter_cap, self.jitter_cap / width, 1.0)
-        kernel = h**2 * cov * np.outer(d, d)
+        kernel = self._kernel(cov, h)
         if stage:
             # Between progressive stages: pose and heading offset in one block, velocity, biases
             # and depth in the other, so that a cloud dragged across the map by a poor fit does

@@ -271,8 +271,8 @@ class PipelineConfig:
     max_yaw_rate_rad_s: float = 5.0
     max_speed_mps: float = 1.5
     max_speed_sigmas: float = 3.0
-    # EKF lost when its position σ exceeds lost_sigma_m or its estimate lies more than
-    # lost_outside_m outside the pool.
+    # Lost when the position σ exceeds lost_sigma_m or the estimate lies more than
+    # lost_outside_m outside the pool (the particle filter once its cloud has converged).
     lost_sigma_m: float = 10.0
     lost_outside_m: float = 1.0
     # De-skewed walls: keep only the velocity across the matched map wall in G (see _associate).
@@ -1686,11 +1686,13 @@ class NavigationPipeline:
                 # An EKF this fast has lost its velocity: re-initialise from a fix. A particle
                 # cloud's mean velocity swings with its spread; its echoes decide instead.
                 self._declare_lost()
-        if (not self.is_pf and self._fixed and not self._lost
+        if ((not self.is_pf or self._converged) and self._fixed and not self._lost
                 and (self._last_plausible_ns is None or t - self._last_plausible_ns >= NS // 2)
                 and self._implausible_position(b)):
             # A position σ of metres, or an estimate well outside the pool, is no fix however
-            # well the (then very wide) gates still pass the echoes: re-initialise.
+            # well the (then very wide) gates still pass the echoes: re-initialise. A converged
+            # particle cloud too: one that lost x keeps y on the side walls, explains most
+            # echoes and can run off along the pool (measured: 27 m out, never declared lost).
             self.counters.implausible_position += 1
             self._declare_lost()
         fixed = self._fixed and not self._lost
