@@ -1088,7 +1088,7 @@ class ParticleEstimator:
         def log_prior(z: NDArray[np.float64]) -> NDArray[np.float64]:
             e = z - mean
             e[:, _ANG] = wrap_angle(e[:, _ANG])
-            return np.asarray(-0.5 * np.einsum("ni,ij,nj->n", e, icov, e))
+            return np.asarray(-0.5 * np.sum(_matmul_rows(e, icov) * e, axis=1))
 
         log_a = beta * (np.asarray(evaluate(prop)) - ll[idx]) + log_prior(prop) - log_prior(x)
         accept = np.log(self.rng.random(n)) < np.where(np.isnan(log_a), -np.inf, log_a)
