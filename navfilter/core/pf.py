@@ -452,7 +452,8 @@ class ParticleEstimator:
         self.move_kernel = float(move_kernel)
         self.last_stages = 0
         """Progressive-correction stages of the last update."""
-        self._last_ll = np.zeros(0)  # log-likelihood of the particles after the last update
+        self._last_ll: NDArray[np.float64] | None = None
+        """Log-likelihood of the particles after the last update (None: none to move with)."""
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._x = np.zeros((0, DIM))
         self._logw = np.zeros(0)
@@ -856,7 +857,7 @@ class ParticleEstimator:
             return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
                                 y, S, nis)
         ll = np.asarray(model.log_likelihood(z, R, self._x), dtype=np.float64)
-        prior = self._move_prior()
+        prior = self._move_prior(ll)
         evaluate = lambda x: np.asarray(model.log_likelihood(z, R, x))  # noqa: E731
         if not self._progressive(ll, evaluate, prior):
             return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
@@ -912,9 +913,10 @@ class ParticleEstimator:
             self._counters["injections"] += 1
             self._counters["injected_particles"] += injected
             self._changed()
-        prior = None if injected else self._move_prior()
+        prior = None if injected else self._move_prior(ll)
         self._pending_injection = 0
-        if not self._progressive(ll, lambda x: field.log_likelihood(pts, x), prior):
+        evaluate = lambda x: field.log_likelihood(pts, x)  # noqa: E731
+        if not self._progressive(ll, evaluate, prior):
             self._counters["echo_rejected"] += 1
             return UpdateReport(t_ns, "echoes", False, "no particle has a finite likelihood",
                                 empty_y, empty_s, math.nan)
@@ -932,7 +934,7 @@ class ParticleEstimator:
         self._pending_injection = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
         ess = self.ess
         resampled = self._maybe_resample(
-            None if prior is None else (lambda x: field.log_likelihood(pts, x), prior))
+            None if prior is None else (evaluate, prior))
         reason = (f"{len(pts)} points, per-point likelihood {w_avg:.3g}, w_fast/w_slow "
                   f"{self.w_fast / self.w_slow if self.w_slow > 0 else math.nan:.3f}, ESS {ess:.0f}"
                   f"{f', {self.last_stages} stages' if self.last_stages > 1 else ''}"
@@ -970,6 +972,7 @@ class ParticleEstimator:
         ``ll`` re-evaluated (``evaluate``) on the moved particles. False when no particle has a
         finite likelihood (cloud untouched)."""
         ll = np.where(np.isnan(ll), -np.inf, ll)
+        self._last_ll = None
         if not math.isfinite(logsumexp(self._logw + ll)):
             return False
         remaining = 1.0
@@ -1038,10 +1041,16 @@ class ParticleEstimator:
 
     # Resampling ----------------------------------------------------------------------------
 
-    def _move_prior(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-        """``(mean, inverse covariance)`` of the cloud before an update, for the move step; None
-        when moves are off or the cloud is not one converged mode."""
+    def _move_prior(self, ll: NDArray[np.float64]
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """``(mean, inverse covariance)`` of the cloud before an update of log-likelihood ``ll``,
+        for the move step; None when moves are off, the cloud is not one converged mode, or no
+        move will follow (the whole update leaves the ESS above both the resampling and the
+        progressive-stage levels: then the belief is not formed here, on the hot path)."""
         if self.move_kernel <= 0 or len(self._x) > self.n_particles:
+            return None
+        level = max(self.resample_threshold, self.progressive_ess) * len(ll)
+        if _ess_of(self._logw + np.where(np.isnan(ll), -np.inf, ll)) >= level:
             return None
         b = self.belief
         if max(b.std(State.X), b.std(State.Y)) > self.shrink_std_m:
@@ -1063,7 +1072,7 @@ class ParticleEstimator:
                 target = self.n_particles
         if target == n and self.ess >= self.resample_threshold * n:
             return False
-        if move is not None and target == n:
+        if move is not None and self._last_ll is not None:
             self._resample_move(n, *move, self._last_ll)
         else:
             self._resample_roughen(target)
