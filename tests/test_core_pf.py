@@ -14,7 +14,7 @@ import pytest
 from filterpy.monte_carlo import systematic_resample as filterpy_systematic
 
 from navfilter.core.likelihood import LikelihoodField, segment_distance_m
-from navfilter.core.measurement import CompassHeading, DepthGauge, Measurement
+from navfilter.core.measurement import CompassHeading, DepthGauge, Measurement, ModelBase
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
 from navfilter.core.pf import ParticleEstimator, systematic_indices
 from navfilter.core.state import DIM, Belief, State
@@ -255,12 +255,14 @@ def test_kidnap_is_recovered_by_injection(l_field: LikelihoodField) -> None:
     assert pose_error(pf, kidnapped)[1] < math.radians(1.0)
 
 
-@pytest.mark.parametrize("trim, injects", [(0.0, True), (0.3, False)])
+@pytest.mark.parametrize("trim, short, injects",
+                         [(0.0, 3, True), (0.3, 3, False), (0.3, 5, True), (0.5, 5, False)])
 def test_a_sector_with_short_echoes_is_no_kidnap(rect_field: LikelihoodField, trim: float,
-                                                 injects: bool) -> None:
-    """A converged cloud, then sectors of 10 echoes of which 3 are 0.6 m short (clutter, a
-    near-wall return): the plain per-point likelihood drops as after a kidnap and injects; the
-    trimmed statistic (best 70 % of the points) does not. A real kidnap still injects."""
+                                                 short: int, injects: bool) -> None:
+    """A converged cloud, then sectors of 10 echoes of which ``short`` are 0.6 m short (clutter,
+    multipath, a near-wall return): the plain per-point likelihood drops as after a kidnap and
+    injects; the statistic trimmed to the best (1 − trim) of the points does not while the
+    short ones are fewer than ``trim``. A real kidnap still injects."""
     truth = np.array([13.0, 2.5, math.radians(20.0)])
     P = np.diag([0.03, 0.03, 0.005, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
     pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(31), rect_field,
@@ -282,7 +284,7 @@ def test_a_sector_with_short_echoes_is_no_kidnap(rect_field: LikelihoodField, tr
     for _ in range(3):
         t = pf.t_ns + HALF_S_NS
         pf.predict(MotionInput.zero(), t)
-        pf.update_echoes(sector(truth, 3), t)
+        pf.update_echoes(sector(truth, short), t)
     assert (pf.counters["injections"] > 0 or pf._pending_injection > 0) == injects
     if not injects:
         for _ in range(3):  # all echoes from 1 m further along y: everything is off
@@ -364,52 +366,91 @@ def _gaussian_pf(n: int, seed: int, x0: np.ndarray | None = None) -> ParticleEst
                              belief=Belief(0, x + np.r_[5, 2, 0, 0, 0, 0, 0, 0, 1.0], P))
 
 
+class _PositionX(ModelBase):
+    """A linear-Gaussian reading of X (m): the Kalman update is the exact answer."""
+
+    _angular = (False,)
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64)[..., State.X][..., None]
+
+
 @pytest.mark.parametrize("r", [0.1, 0.003])
-def test_depth_update_matches_the_kalman_update(r: float) -> None:
+def test_linear_update_matches_the_kalman_update(r: float) -> None:
     """Linear-Gaussian case: the PF's posterior is the Kalman one. With r = 3 mm against a 20 cm
     prior spread only ~1.5 % of the particles lie inside the likelihood: progressive correction
     (several stages) is what keeps the posterior mean and variance right."""
     n = 20_000
     pf = _gaussian_pf(n, 13)
     prior = pf.belief
-    z = 1.3
-    m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 1e6)
+    z = prior.x[State.X] + 0.3
+    m = Measurement(0, np.array([z]), np.array([[r * r]]), _PositionX(), "x", 1e6)
     rep = pf.update(m)
     assert rep.accepted
-    p0 = prior.P[State.Z, State.Z]
+    p0 = prior.P[State.X, State.X]
     s = p0 + r * r
-    assert rep.nis == pytest.approx((z - prior.x[State.Z]) ** 2 / s, rel=0.05)
-    post_mean = prior.x[State.Z] + p0 / s * (z - prior.x[State.Z])
+    assert rep.nis == pytest.approx((z - prior.x[State.X]) ** 2 / s, rel=0.05)
+    post_mean = prior.x[State.X] + p0 / s * (z - prior.x[State.X])
     post_var = p0 * r * r / s
     b = pf.belief
-    assert abs(b.x[State.Z] - post_mean) < 0.1 * math.sqrt(post_var)
-    # Roughening adds ≈ 4 % variance per resampling stage.
-    assert 0.9 < b.P[State.Z, State.Z] / post_var < 1.2
+    assert abs(b.x[State.X] - post_mean) < 0.1 * math.sqrt(post_var)
+    assert 0.9 < b.P[State.X, State.X] / post_var < 1.2
     assert pf.last_stages == (1 if r > 0.05 else pytest.approx(3, abs=1))
 
 
+def test_depth_is_a_kalman_substate() -> None:
+    """Depth is carried analytically ("Depth" in the module docstring): a reading is the exact
+    scalar Kalman update, leaves the weights and every other state untouched, and its variance
+    grows by Q_zz over a predict; the belief's Z row holds only that variance."""
+    pf = _gaussian_pf(5_000, 3)
+    prior, w0, x0 = pf.belief, pf.weights, pf.particles
+    p0, z0 = prior.P[State.Z, State.Z], prior.x[State.Z]
+    assert p0 == pytest.approx(0.2**2, rel=1e-9)
+    assert np.all(x0[:, State.Z] == z0)
+    r, z = 0.05, 1.3
+    rep = pf.update(Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 9.0))
+    assert rep.accepted and rep.nis == pytest.approx((z - z0) ** 2 / (p0 + r * r), rel=1e-9)
+    b = pf.belief
+    assert b.x[State.Z] == pytest.approx(z0 + p0 / (p0 + r * r) * (z - z0), rel=1e-9)
+    assert b.P[State.Z, State.Z] == pytest.approx(p0 * r * r / (p0 + r * r), rel=1e-9)
+    assert np.all(b.P[State.Z, :State.Z] == 0.0)
+    assert np.array_equal(pf.weights, w0) and pf.counters["resamples"] == 0
+    assert np.array_equal(pf.particles[:, :State.Z], x0[:, :State.Z])
+    far = Measurement(0, np.array([9.0]), np.array([[r * r]]), DepthGauge(), "depth", 9.0)
+    assert not pf.update(far).accepted and pf.counters["rejected_gate"] == 1
+    motion = ImuDrivenPlanar()
+    u = MotionInput(np.zeros(2), 0.0, vz_mps=0.1)
+    var = pf.belief.P[State.Z, State.Z]
+    pf.predict(u, HALF_S_NS)
+    q = motion.Q(np.zeros(DIM), u, 0.5)[State.Z, State.Z]
+    assert pf.belief.P[State.Z, State.Z] == pytest.approx(var + q, rel=1e-9)
+    assert pf.belief.x[State.Z] == pytest.approx(b.x[State.Z] + 0.05, abs=1e-12)
+    assert len(np.unique(pf.particles[:, State.Z])) == 1
+
+
 def test_resample_move_keeps_the_kalman_posterior() -> None:
-    """Ten depth readings (r = 5 cm against a 20 cm prior), each followed by a resampling
+    """Ten readings of X (r = 5 cm against a 20 cm prior), each followed by a resampling
     (threshold 1). Roughening adds its h² = 4 % of variance every time, which the next readings
     only partly undo; the Metropolis–Hastings move (``move_kernel``) aims at the posterior itself,
     so the cloud keeps the Kalman variance, and it still separates the resampled duplicates."""
-    r, z, n = 0.05, 1.3, 20_000
+    r, n = 0.05, 20_000
     ratio, unique = {}, {}
     for mk in (0.0, 0.5):
         prior = _gaussian_pf(n, 21).belief
         pf = ParticleEstimator(ImuDrivenPlanar(), n, np.random.default_rng(21), belief=prior,
                                resample_threshold=1.0, move_kernel=mk)
+        z = prior.x[State.X] + 0.1
         for _ in range(10):
-            m = Measurement(0, np.array([z]), np.array([[r * r]]), DepthGauge(), "depth", 1e6)
+            m = Measurement(0, np.array([z]), np.array([[r * r]]), _PositionX(), "x", 1e6)
             assert pf.update(m).accepted
-        kalman_var = 1.0 / (1.0 / prior.P[State.Z, State.Z] + 10 / r**2)
-        ratio[mk] = pf.belief.P[State.Z, State.Z] / kalman_var
-        unique[mk] = len(np.unique(pf.particles[:, State.Z]))
+        kalman_var = 1.0 / (1.0 / prior.P[State.X, State.X] + 10 / r**2)
+        ratio[mk] = pf.belief.P[State.X, State.X] / kalman_var
+        unique[mk] = len(np.unique(pf.particles[:, State.X]))
         assert pf.counters["resamples"] >= 10
     assert 0.9 < ratio[0.5] < 1.1
-    assert ratio[0.0] > 1.15  # roughening widened it (measured 1.23; the move 1.00)
+    assert ratio[0.0] > 1.15  # roughening widened it (measured 1.31; the move 0.98)
     assert unique[0.5] > 0.5 * n
-    assert pf.counters["moves_accepted"] > 5 * n
+    assert pf.counters["moves_accepted"] > 3 * n  # 10 moves of n particles, about half accepted
 
 
 def test_compass_update_and_gate() -> None:

@@ -104,9 +104,13 @@ carries, unlike AMCL's fixed beam count). Two averages follow it::
 where, for the averages only, ``w_avg`` is made robust to echoes the map cannot explain
 (``recovery_trim``): the mean over particles drawn by weight of ``exp(mean of the best
 (1 − recovery_trim) share of the per-point log-densities)``. A kidnap misplaces nearly every
-echo, clutter or a short echo off a near wall a few; with the plain mean, a sector with 3 of 10
-such echoes made a converged cloud look lost once per turn and the injected particles, fitting
-the one wall in view, spread it metres along that wall (measured on the kidnap scenario).
+echo, clutter, multipath or a short echo off a near wall a few; with the plain mean, a sector
+with 3 of 10 such echoes made a converged cloud look lost once per turn and the injected
+particles, fitting the one wall in view, spread it metres along that wall (measured on the kidnap
+scenario). The best half is kept (``recovery_trim = 0.5``): sectors of the simulated runs with 4
+to 6 of 10 echoes 0.2–0.8 m off the map at the *true* pose made the best 70 % (0.3) inject into a
+converged cloud and withhold its fix (kidnap seeds 12 and 13 after their recovery, L-pool seed 10
+2.4 m off for 2 s; 20 seeds: kidnap back within 2 turns 16 → 19, L-pool worst run 0.51 → 0.095 m).
 A fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
 (when above ``min_injection_fraction``) is replaced by poses drawn uniformly over the pool
 (``PoolMap.contains``) with the yaw from the heading prior when one is set
@@ -138,11 +142,24 @@ resolves a rectangle's 180° twin: the twin's particles are never drawn. A cloud
 ``n_particles`` is resampled down to ``n_particles`` at the end of the first update after which
 its position spread is below ``shrink_std_m``.
 
-Limitation: in weakly coupled, slowly moving states (depth, compass offset, biases) the cloud's
-spread comes only from the process noise and the roughening. Progressive correction keeps a
-sharp reading from collapsing the cloud (a 3 mm depth against a 20 cm spread still gives the
+Depth
+-----
+Depth is decoupled from every other state, in the motion model (``z' = z + v_z Δt``, its own
+noise ``Q_zz``) and in every measurement but the depth gauge's (``h(x) = Z``), so it is carried
+as one scalar Kalman filter (exact Rao–Blackwellisation) instead of as a particle coordinate:
+every particle holds the same Z, the mean, and the variance ``σ_z²`` is kept beside the cloud
+(``σ_z² += Q_zz`` per predict; a :class:`~navfilter.core.measurement.DepthGauge` reading is the
+Kalman update ``K = σ_z² / (σ_z² + R)``, gated on ``y² / (σ_z² + R)``, the weights untouched).
+As a particle coordinate, the 1 Hz depth readings triggered most of the converged cloud's
+resamplings (lawnmower seed 0, steady state: 85 of 115 in 90 s; 55 are left), each resampling,
+and moving or roughening, every state for what only the depth had learnt. The belief's Z row and
+column are ``σ_z²`` on the diagonal and zero elsewhere.
+
+Limitation: in weakly coupled, slowly moving states (compass offset, biases) the cloud's spread
+comes only from the process noise and the roughening. Progressive correction keeps a sharp
+reading from collapsing the cloud (a 3 mm reading against a 20 cm spread still gives the
 Kalman posterior, see the tests), but initialise them near their values (the ``others`` belief
-of :meth:`global_init`, the first depth sample).
+of :meth:`global_init`).
 """
 
 from __future__ import annotations
@@ -155,7 +172,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from navfilter.core.likelihood import LikelihoodField
-from navfilter.core.measurement import Measurement, UpdateReport
+from navfilter.core.measurement import DepthGauge, Measurement, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
 from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_state
 from sonar.geometry import wrap_angle
@@ -301,6 +318,7 @@ class ParticleSnapshot:
     w_fast: float
     heading_prior: tuple[float, float] | None
     pending_injection: int = 0
+    depth_var_m2: float = 0.0
 
 
 class ParticleEstimator:
@@ -324,7 +342,8 @@ class ParticleEstimator:
         Kernel width ``h`` of the jitter after resampling, as a fraction of the cloud's
         covariance square root (correlations kept).
     jitter_floor
-        Minimum jitter per state ``(DIM,)`` (state units); default 2 mm, 0.05°, 1 mm/s.
+        Minimum jitter per state ``(DIM,)`` (state units); default 2 mm, 0.05°, 1 mm/s. Z's is
+        ignored (depth is not a particle coordinate, see "Depth").
     jitter_cap
         Maximum kernel width per state ``(DIM,)``; default 0.1 m, 2°, 0.1 m/s, others unbounded.
     alpha_slow, alpha_fast
@@ -375,7 +394,7 @@ class ParticleEstimator:
         progressive_ess: float = 0.25,
         max_stages: int = 6,
         stage_roughening: float = 0.5,
-        recovery_trim: float = 0.3,
+        recovery_trim: float = 0.5,
         recovery_particles: int = 256,
         max_particle_speed_mps: float = 3.0,
         max_accel_bias_mps2: float = 0.2,
@@ -415,6 +434,7 @@ class ParticleEstimator:
                 raise ValueError(
                     f"jitter_floor must be {DIM} finite values ≥ 0, got {floor.tolist()}"
                 )
+        floor[State.Z] = 0.0  # every particle holds the same depth ("Depth")
         self.jitter_floor = floor
         cap = np.full(DIM, np.inf)
         for k, v in _DEFAULT_JITTER_CAP.items():
@@ -456,6 +476,8 @@ class ParticleEstimator:
         """Log-likelihood of the particles after the last update (None: none to move with)."""
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._x = np.zeros((0, DIM))
+        self._depth_var = 0.0
+        """Variance of Z (m²); its mean is every particle's Z ("Depth")."""
         self._logw = np.zeros(0)
         self._t_ns = 0
         self._q_key: tuple[object, float, float] | None = None
@@ -556,6 +578,9 @@ class ParticleEstimator:
         if self._belief is None:
             w = np.exp(self._logw)
             mean, cov, _ = _weighted_mean_cov(self._x, w, _ANG)
+            mean[State.Z] = self._x[0, State.Z]
+            cov[State.Z, :] = cov[:, State.Z] = 0.0
+            cov[State.Z, State.Z] = self._depth_var
             cov[np.diag_indices(DIM)] += _COV_FLOOR
             try:
                 np.linalg.cholesky(cov)
@@ -572,7 +597,8 @@ class ParticleEstimator:
     def snapshot(self) -> ParticleSnapshot:
         """The full filter state (copies), for :meth:`restore`."""
         return ParticleSnapshot(self._t_ns, self._x.copy(), self._logw.copy(), self.w_slow,
-                                self.w_fast, self._heading_prior, self._pending_injection)
+                                self.w_fast, self._heading_prior, self._pending_injection,
+                                self._depth_var)
 
     def restore(self, s: ParticleSnapshot) -> None:
         """Return to a :meth:`snapshot` (not counted as a reset)."""
@@ -582,6 +608,7 @@ class ParticleEstimator:
         self.w_slow, self.w_fast = s.w_slow, s.w_fast
         self._heading_prior = s.heading_prior
         self._pending_injection = s.pending_injection
+        self._depth_var = s.depth_var_m2
         self._changed()
 
     # Initialisation ------------------------------------------------------------------------
@@ -592,7 +619,8 @@ class ParticleEstimator:
         n = self.n_particles if n is None else int(n)
         L = _sqrt_psd(np.asarray(belief.P))
         x = belief.x + _matmul_rows(self.rng.standard_normal((n, DIM)), L.T)
-        self._set_cloud(wrap_state(x), belief.t_ns)
+        z = int(State.Z)
+        self._set_cloud(wrap_state(x), belief.t_ns, depth=(belief.x[z], belief.P[z, z]))
         self._heading_prior = None
 
     def reset(self, belief: Belief) -> None:
@@ -617,10 +645,19 @@ class ParticleEstimator:
         self._set_cloud(wrap_state(x[good]), self._t_ns if t_ns is None else int(t_ns), lw[good])
 
     def _set_cloud(self, x: NDArray[np.float64], t_ns: int,
-                   log_weights: NDArray[np.float64] | None = None) -> None:
-        self._x = x
+                   log_weights: NDArray[np.float64] | None = None,
+                   depth: tuple[float, float] | None = None) -> None:
+        """Install the cloud; Z becomes the Kalman substate ``depth = (mean, variance)``, by
+        default the weighted mean and variance of ``x``'s Z column."""
         lw = np.zeros(len(x)) if log_weights is None else log_weights
         self._logw = lw - logsumexp(lw)
+        if depth is None:
+            w = np.exp(self._logw)
+            mean = float(w @ x[:, State.Z])
+            depth = (mean, float(w @ (x[:, State.Z] - mean) ** 2))
+        x[:, State.Z] = depth[0]
+        self._depth_var = float(depth[1])
+        self._x = x
         self._t_ns = int(t_ns)
         self.w_slow = self.w_fast = 0.0
         self._pending_injection = 0
@@ -683,7 +720,8 @@ class ParticleEstimator:
             mu = np.zeros(len(rest))
             sd = np.array([_DEFAULT_OTHERS_SIGMA[s] for s in rest])
         x[:, rest] = mu + sd * self.rng.standard_normal((n, len(rest)))
-        self._set_cloud(wrap_state(x), self._t_ns if t_ns is None else int(t_ns))
+        self._set_cloud(wrap_state(x), self._t_ns if t_ns is None else int(t_ns),
+                        depth=(float(mu[-1]), float(sd[-1]) ** 2))
         mean_yaw = heading_prior_rad - map_heading_rad - heading_offset_rad
         self.set_heading_prior(mean_yaw, math.hypot(heading_sigma_rad, heading_offset_sigma_rad))
 
@@ -728,14 +766,14 @@ class ParticleEstimator:
         motion = self.motion
         if motion.Q_DEPENDS_ON_STATE:
             Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
-            L = _sqrt_psd(Q)
+            L = _planar_sqrt(Q)
         else:
             # Q of Δt and the input's gap only: made (with its square root, an eigen-
             # decomposition) once per distinct step, as the EKF reuses its Q.
             key = (motion, dt, u.unmeasured_s)
             if key != self._q_key:
                 Q = motion.Q(self._x[0], u, dt)
-                self._q_key, self._q_cached = key, (Q, _sqrt_psd(Q))
+                self._q_key, self._q_cached = key, (Q, _planar_sqrt(Q))
             Q, L = self._q_cached
         x = motion.f(self._x, u, dt)
         if np.any(Q):
@@ -745,6 +783,7 @@ class ParticleEstimator:
             self._counters["numerical"] += 1
             return False
         self._bound_particles()
+        self._depth_var += float(Q[State.Z, State.Z])
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
             # Dead-reckon the yaw prior with the model's ψ' = ψ + ψ̇ Δt and its noise.
@@ -821,6 +860,8 @@ class ParticleEstimator:
         model = m.model
         k = model.dim
         z, R = np.asarray(m.z), np.asarray(m.R)
+        if isinstance(model, DepthGauge) and z.shape == (1,) and R.shape == (1, 1):
+            return self._update_depth(m, float(z[0]), float(R[0, 0]))
         nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
         if z.shape != (k,) or R.shape != (k, k):
             return self._reject(m, "rejected_nonfinite",
@@ -864,6 +905,28 @@ class ParticleEstimator:
                                 y, S, nis)
         self._maybe_resample(None if prior is None else (evaluate, prior))
         self._counters["accepted"] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
+
+    def _update_depth(self, m: Measurement, z: float, r: float) -> UpdateReport:
+        """The depth substate's scalar Kalman update ("Depth"): ``y = z − Z``, ``S = σ_z² + r``,
+        ``Z += K y``, ``σ_z² ← (1 − K) σ_z²``, ``K = σ_z² / S``; the weights untouched."""
+        y, S = np.array([z - self._x[0, State.Z]]), np.array([[self._depth_var + r]])
+        if not (math.isfinite(z) and math.isfinite(r)):
+            return self._reject(m, "rejected_nonfinite",
+                                f"non-finite measurement z=[{z}] R=[[{r}]]", y * np.nan, S * np.nan)
+        if r <= 0:
+            return self._reject(m, "rejected_nonfinite",
+                                f"R is not symmetric positive definite: [[{r}]]", y * np.nan,
+                                S * np.nan)
+        nis = float(y[0] ** 2 / S[0, 0])
+        if nis > m.gate_chi2:
+            return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
+                                y, S, nis)
+        gain = self._depth_var / S[0, 0]
+        self._x[:, State.Z] += gain * y[0]
+        self._depth_var *= 1.0 - gain
+        self._counters["accepted"] += 1
+        self._changed()
         return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
 
     def update_echoes(self, points_body_m: ArrayLike, t_ns: int) -> UpdateReport:
@@ -1116,6 +1179,7 @@ class ParticleEstimator:
         width = h * np.sqrt(np.diag(cov))
         with np.errstate(divide="ignore", invalid="ignore"):
             d = np.where(width > self.jitter_cap, self.jitter_cap / width, 1.0)
+        d[State.Z] = 0.0  # every particle holds the same depth ("Depth")
         return np.asarray(h**2 * cov * np.outer(d, d))
 
     def _resample_roughen(self, n: int, h: float | None = None, stage: bool = False) -> None:
@@ -1149,6 +1213,14 @@ class ParticleEstimator:
             yaw, var = self._heading_prior
             src[:, State.YAW] = yaw + math.sqrt(var) * self.rng.standard_normal(k)
         return src
+
+
+def _planar_sqrt(Q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Square root of ``Q`` for the particles' process noise: none on Z, whose ``Q_zz`` goes
+    into the depth substate's variance ("Depth")."""
+    Qp = Q.copy()
+    Qp[State.Z, :] = Qp[:, State.Z] = 0.0
+    return _sqrt_psd(Qp)
 
 
 def _usable(x: NDArray[np.float64]) -> NDArray[np.bool_]:
