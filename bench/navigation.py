@@ -384,6 +384,8 @@ def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tup
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds first-seed … first-seed + seeds − 1 (held-out sets)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--scenarios", nargs="*", default=list(SCENARIOS))
     ap.add_argument("--duration-s", type=float, default=None,
@@ -392,15 +394,16 @@ def main(argv: list[str] | None = None) -> None:
                     help="steady-state figures from this time on (s)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    jobs = [(name, seed, args.duration_s) for name in args.scenarios for seed in range(args.seeds)]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(name, seed, args.duration_s) for name in args.scenarios for seed in seeds]
     results: dict[str, dict[str, list[FilterRun]]] = {n: {f: [] for f in FILTERS}
                                                       for n in args.scenarios}
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         for (name, _seed, _d), out in zip(jobs, pool.map(one_seed, jobs), strict=True):
             for f in FILTERS:
                 results[name][f].append(out[f])
-    print(f"{args.seeds} seeds per scenario; steady state from {args.steady_s:g} s; evaluation "
-          f"every {EVAL_STEP_NS / NS:g} s after the first fix")
+    print(f"{args.seeds} seeds per scenario ({seeds[0]}–{seeds[-1]}); steady state from "
+          f"{args.steady_s:g} s; evaluation every {EVAL_STEP_NS / NS:g} s after the first fix")
     for name in args.scenarios:
         for f in FILTERS:
             summarise(name, f, results[name][f], args.steady_s)

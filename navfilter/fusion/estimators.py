@@ -124,12 +124,7 @@ class PfAdapter:
 
     def pose(self) -> NDArray[np.float64]:
         """Weighted mean ``(x, y, yaw)`` (circular yaw), without the full covariance."""
-        est = self.estimator
-        x = est.particles
-        w = est.weights
-        xy = w @ x[:, [State.X, State.Y]]
-        yaw = math.atan2(float(w @ np.sin(x[:, State.YAW])), float(w @ np.cos(x[:, State.YAW])))
-        return np.array([xy[0], xy[1], yaw])
+        return self.estimator.mean_pose()
 
     def belief(self) -> Belief:
         return self.estimator.belief
