@@ -854,7 +854,8 @@ class ParticleEstimator:
     # Updates -------------------------------------------------------------------------------
 
     def update(self, m: Measurement) -> UpdateReport:
-        """Weight the particles by ``m`` if it is finite and the cloud's NIS is inside its gate."""
+        """Weight the particles by ``m`` if it is finite and the cloud's NIS is inside its gate (a
+        depth reading updates the depth substate instead, module docstring "Depth")."""
         self._require()
         self._counters["updates"] += 1
         model = m.model
