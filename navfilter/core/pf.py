@@ -172,7 +172,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from navfilter.core.likelihood import LikelihoodField
-from navfilter.core.measurement import DepthGauge, Measurement, UpdateReport
+from navfilter.core.measurement import DepthGauge, Measurement, MeasurementModel, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
 from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_state
 from sonar.geometry import wrap_angle
@@ -861,8 +861,6 @@ class ParticleEstimator:
         model = m.model
         k = model.dim
         z, R = np.asarray(m.z), np.asarray(m.R)
-        if isinstance(model, DepthGauge) and z.shape == (1,) and R.shape == (1, 1):
-            return self._update_depth(m, float(z[0]), float(R[0, 0]))
         nan_y, nan_s = np.full(k, np.nan), np.full((k, k), np.nan)
         if z.shape != (k,) or R.shape != (k, k):
             return self._reject(m, "rejected_nonfinite",
@@ -879,12 +877,17 @@ class ParticleEstimator:
         except np.linalg.LinAlgError:
             return self._reject(m, "rejected_nonfinite",
                                 f"R is not symmetric positive definite: {R.tolist()}", nan_y, nan_s)
-        w = np.exp(self._logw)
-        zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
-        ang = np.asarray(model.angular, dtype=bool)
-        z_bar, C, _ = _weighted_mean_cov(zp, w, ang)
-        y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
-        S = C + R
+        depth = isinstance(model, DepthGauge)
+        if depth:  # the depth substate's own innovation ("Depth")
+            y = z - self._x[0, State.Z]
+            S = R + self._depth_var
+        else:
+            w = np.exp(self._logw)
+            zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
+            ang = np.asarray(model.angular, dtype=bool)
+            z_bar, C, _ = _weighted_mean_cov(zp, w, ang)
+            y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
+            S = C + R
         S = 0.5 * (S + S.T)
         try:
             Ls = np.linalg.cholesky(S)
@@ -898,37 +901,34 @@ class ParticleEstimator:
         if nis > m.gate_chi2:
             return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
                                 y, S, nis)
+        if depth:
+            self._update_depth(float(y[0]), float(S[0, 0]))
+        elif not self._update_particles(model, z, R):
+            return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
+                                y, S, nis)
+        self._counters["accepted"] += 1
+        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
+
+    def _update_particles(self, model: MeasurementModel, z: NDArray[np.float64],
+                          R: NDArray[np.float64]) -> bool:
+        """``ℓ_i += log p(z | x_i)`` by progressive correction, then resample when due; false
+        (cloud untouched) when no particle has a finite likelihood."""
         ll = np.asarray(model.log_likelihood(z, R, self._x), dtype=np.float64)
         prior = self._move_prior(ll)
         evaluate = lambda x: np.asarray(model.log_likelihood(z, R, x))  # noqa: E731
         if not self._progressive(ll, evaluate, prior):
-            return self._reject(m, "rejected_numerical", "no particle has a finite likelihood",
-                                y, S, nis)
+            return False
         self._maybe_resample(None if prior is None else (evaluate, prior))
-        self._counters["accepted"] += 1
-        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
+        return True
 
-    def _update_depth(self, m: Measurement, z: float, r: float) -> UpdateReport:
-        """The depth substate's scalar Kalman update ("Depth"): ``y = z − Z``, ``S = σ_z² + r``,
-        ``Z += K y``, ``σ_z² ← (1 − K) σ_z²``, ``K = σ_z² / S``; the weights untouched."""
-        y, S = np.array([z - self._x[0, State.Z]]), np.array([[self._depth_var + r]])
-        if not (math.isfinite(z) and math.isfinite(r)):
-            return self._reject(m, "rejected_nonfinite",
-                                f"non-finite measurement z=[{z}] R=[[{r}]]", y * np.nan, S * np.nan)
-        if r <= 0:
-            return self._reject(m, "rejected_nonfinite",
-                                f"R is not symmetric positive definite: [[{r}]]", y * np.nan,
-                                S * np.nan)
-        nis = float(y[0] ** 2 / S[0, 0])
-        if nis > m.gate_chi2:
-            return self._reject(m, "rejected_gate", f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}",
-                                y, S, nis)
-        gain = self._depth_var / S[0, 0]
-        self._x[:, State.Z] += gain * y[0]
+    def _update_depth(self, y: float, s: float) -> None:
+        """The depth substate's scalar Kalman update ("Depth") for the innovation ``y = z − Z`` of
+        variance ``s = σ_z² + r``: ``Z += K y``, ``σ_z² ← (1 − K) σ_z²``, ``K = σ_z² / s``; the
+        weights untouched."""
+        gain = self._depth_var / s
+        self._x[:, State.Z] += gain * y
         self._depth_var *= 1.0 - gain
-        self._counters["accepted"] += 1
         self._changed()
-        return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
 
     def update_echoes(self, points_body_m: ArrayLike, t_ns: int) -> UpdateReport:
         """Weight the particles by the likelihood field of the echo points ``(M, 2)`` (body frame,
