@@ -256,7 +256,8 @@ def test_kidnap_is_recovered_by_injection(l_field: LikelihoodField) -> None:
 
 
 @pytest.mark.parametrize("trim, short, injects",
-                         [(0.0, 3, True), (0.3, 3, False), (0.3, 5, True), (0.5, 5, False)])
+                         [(0.0, 3, True), (0.3, 3, False), (0.3, 5, True), (0.5, 5, False),
+                          (0.5, 7, True), (0.7, 6, False)])
 def test_a_sector_with_short_echoes_is_no_kidnap(rect_field: LikelihoodField, trim: float,
                                                  short: int, injects: bool) -> None:
     """A converged cloud, then sectors of 10 echoes of which ``short`` are 0.6 m short (clutter,

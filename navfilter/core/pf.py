@@ -107,10 +107,15 @@ where, for the averages only, ``w_avg`` is made robust to echoes the map cannot 
 echo, clutter, multipath or a short echo off a near wall a few; with the plain mean, a sector
 with 3 of 10 such echoes made a converged cloud look lost once per turn and the injected
 particles, fitting the one wall in view, spread it metres along that wall (measured on the kidnap
-scenario). The best half is kept (``recovery_trim = 0.5``): sectors of the simulated runs with 4
-to 6 of 10 echoes 0.2–0.8 m off the map at the *true* pose made the best 70 % (0.3) inject into a
-converged cloud and withhold its fix (kidnap seeds 12 and 13 after their recovery, L-pool seed 10
-2.4 m off for 2 s; 20 seeds: kidnap back within 2 turns 16 → 19, L-pool worst run 0.51 → 0.095 m).
+scenario). The best 30 % are kept (``recovery_trim = 0.7``): sectors of the simulated runs with 4
+to 7 of 10 echoes 0.2–0.8 m off the map at the *true* pose (near a wall, three sectors in a row
+in the L-pool) made the best 70 % (0.3) and then the best half (0.5) inject into a converged
+cloud, which the injected particles then dragged metres off for seconds (L-pool seed 12 at 72 s;
+kidnap seeds 12, 13 after their recovery) or, inheriting its velocity, never settled (held-out
+kidnap seed 21). A kidnap still misplaces nearly every echo of the sectors that see the walls it
+moved along. 20 seeds per scenario, 0.5 → 0.7: kidnap back within 2 turns 19 → 20 (worst 2.07 →
+1.08 turns), held-out seeds 20–39 diverged 1 → 0; every scenario's steady RMSE as before or
+lower.
 A fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
 (when above ``min_injection_fraction``) is replaced by poses drawn uniformly over the pool
 (``PoolMap.contains``) with the yaw from the heading prior when one is set
@@ -394,7 +399,7 @@ class ParticleEstimator:
         progressive_ess: float = 0.25,
         max_stages: int = 6,
         stage_roughening: float = 0.5,
-        recovery_trim: float = 0.5,
+        recovery_trim: float = 0.7,
         recovery_particles: int = 256,
         max_particle_speed_mps: float = 3.0,
         max_accel_bias_mps2: float = 0.2,
