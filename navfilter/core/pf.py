@@ -110,12 +110,11 @@ particles, fitting the one wall in view, spread it metres along that wall (measu
 scenario). The best 30 % are kept (``recovery_trim = 0.7``): sectors of the simulated runs with 4
 to 7 of 10 echoes 0.2–0.8 m off the map at the *true* pose (near a wall, three sectors in a row
 in the L-pool) made the best 70 % (0.3) and then the best half (0.5) inject into a converged
-cloud, which the injected particles then dragged metres off for seconds (L-pool seed 12 at 72 s;
-kidnap seeds 12, 13 after their recovery) or, inheriting its velocity, never settled (held-out
-kidnap seed 21). A kidnap still misplaces nearly every echo of the sectors that see the walls it
-moved along. 20 seeds per scenario, 0.5 → 0.7: kidnap back within 2 turns 19 → 20 (worst 2.07 →
-1.08 turns), held-out seeds 20–39 diverged 1 → 0; every scenario's steady RMSE as before or
-lower.
+cloud, which the injected particles then dragged metres off for seconds (L-pool seed 12 at 72 s:
+4–5.7 m for 6 s; kidnap seeds 12, 13 after their recovery). A kidnap still misplaces nearly every
+echo of the sectors that see the walls it moved along. 20 seeds per scenario, 0.5 → 0.7: kidnap
+back within 2 turns 19 → 20 (worst 2.07 → 1.08 turns), held-out seeds 20–39 diverged 1 → 0;
+every scenario's steady RMSE as before or lower.
 A fraction ``min(max_injection_fraction, max(0, 1 − w_fast / w_slow))`` of the particles
 (when above ``min_injection_fraction``) is replaced by poses drawn uniformly over the pool
 (``PoolMap.contains``) with the yaw from the heading prior when one is set
