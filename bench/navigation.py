@@ -37,7 +37,7 @@ alone in this process afterwards (lawnmower seed 0, median of 3).
     .venv/bin/python bench/navigation.py --seeds 20 --workers 2
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
 
-The EKF's motion-model noise below is :class:`navfilter.core.motion.ImuMotionNoise` derived from
+Both filters' motion-model noise below is :class:`navfilter.core.motion.ImuMotionNoise` derived from
 the simulated autopilot (``imu.sim`` defaults): the accelerometer's white noise (0.03 m/s² per
 50 Hz sample); a velocity walk for the one unmodelled acceleration the simulator has, the attitude
 error leaking gravity into the levelled horizontal (``g σ_tilt`` = 9.81 · 0.1° = 0.017 m/s² white
@@ -45,10 +45,10 @@ at the 25 Hz attitude rate: density ``(g σ_tilt)² T_att``, so ``g σ_tilt √T
 the gyro's white noise (0.15 °/s per sample: the pipeline removes the gyro's heading-rate bias,
 :mod:`navfilter.fusion.gyrobias`, and the yaw errors show no residual of it); no velocity damping
 (the accelerometer already measures drag, and a leak makes a cruising vehicle's estimate lag); a
-small accelerometer-bias walk (the simulated bias is constant). The compass noise is the simulated
-attitude yaw's (0.3°, white; the pipeline's default 0.5° allows for a real autopilot's filtered
-yaw). The PCRLB keeps the noise the bench used before these were derived (``BOUND_*``), so that
-RMSE / PCRLB stays comparable between versions.
+small accelerometer-bias walk (the simulated bias is constant). The EKF is told the simulated
+attitude yaw's compass noise (0.3°, white); the PF keeps the pipeline's default 0.5° (it allows for
+a real autopilot's filtered yaw). The PCRLB keeps the noise the bench used before these were
+derived (``BOUND_*``), so that RMSE / PCRLB stays comparable between versions.
 """
 
 from __future__ import annotations
@@ -112,17 +112,6 @@ def bound_motion_noise() -> ImuMotionNoise:
                           velocity_walk_mps_sqrt_s=0.005, damping_per_s=0.0)
 
 
-def pf_motion_noise() -> ImuMotionNoise:
-    """The particle filter's motion noise: the heading noise kept at 1 °/s and its own velocity walk
-    (0.005 m/s/√s, its tuning before the EKF's noise was derived; not re-derived for the PF). The
-    process noise is also the cloud's only yaw diversity between scans; at 0.3 °/s the yaw of a
-    still vehicle's cloud collapsed and 2 of 20 static runs were lost (steady RMSE 0.8 and 18 m; at
-    1 °/s 0.06 and 0.12 m), and one rotated-map run reset."""
-    n = motion_noise()
-    return ImuMotionNoise(gyro_sigma_rad_s=math.radians(1.0), accel_bias_walk=n.accel_bias_walk,
-                          velocity_walk_mps_sqrt_s=0.005, damping_per_s=n.damping_per_s)
-
-
 def ekf_pipeline(run: SimulatedRun, sonar: Literal["walls", "echoes"] = "walls",
                  fix_motion: Literal["rotation", "kinematic"] = "kinematic") -> NavigationPipeline:
     sc = run.scenario
@@ -147,7 +136,7 @@ def pf_pipeline(run: SimulatedRun, n_particles: int = 5000) -> NavigationPipelin
     cfg = PipelineConfig.for_particle_filter(sc.pool, mount=sc.mount,
                                              map_heading_rad=sc.map_heading_rad)
     return NavigationPipeline.with_particle_filter(
-        cfg, n_particles, np.random.default_rng(run.seed), pf_motion_noise(),
+        cfg, n_particles, np.random.default_rng(run.seed), motion_noise(),
         range_m=sc.sonar.range_m)
 
 
@@ -359,11 +348,11 @@ def ekf_steps_per_s(n: int = 20000) -> float:
 def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tuple[float, float]:
     """Median PF ``update_echoes`` and ``predict`` time (ms) on a converged cloud."""
     pool = get_scenario("lawnmower").pool
-    fld = LikelihoodField(pool, max_range_m=15.0, tempering_k=2.0)
+    fld = LikelihoodField(pool, max_range_m=15.0, tempering_k=2.0, z_wide=0.05)  # the pipeline's
     x = np.zeros(DIM)
     x[[State.X, State.Y]] = [12.0, 3.5]
     P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
-    pf = ParticleEstimator(ImuDrivenPlanar(pf_motion_noise()), n_particles,
+    pf = ParticleEstimator(ImuDrivenPlanar(motion_noise()), n_particles,
                            np.random.default_rng(1), fld, belief=Belief(0, x, P))
     b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
     r, _, _ = pool.raycast(x[:2], b, 15.0)

@@ -152,7 +152,25 @@ def test_point_cap_subsamples_evenly() -> None:
     assert len(sel) == 10 and sel[0, 0] == 0 and sel[-1, 0] == 99
 
 
+def test_wide_term_density_and_grid_reach() -> None:
+    """The wide hit term adds ``z_wide N(d; 0, σ_wide)`` to the density, and the grid reaches 3
+    σ_wide beyond the walls, so a point 2.5 m outside still reads the wide term, not the floor."""
+    fld = LikelihoodField(RECT, max_range_m=15.0, z_wide=0.05, sigma_wide_m=1.0)
+    d = np.array([0.0, 0.3, 1.0, 2.5])
+    pts = np.c_[25.0 + d, np.full(4, 3.5)]  # beyond the x = 25 wall, mid-way along it
+    gauss = lambda z, s: z * np.exp(-0.5 * (d / s) ** 2) / (math.sqrt(2 * math.pi) * s)  # noqa: E731
+    dens = gauss(0.9, 0.1) + gauss(0.05, 1.0) + 0.1 / 15.0
+    assert fld.exact_log_density(pts) == pytest.approx(np.log(dens), abs=1e-12)
+    assert fld.log_density_at(pts) == pytest.approx(np.log(dens), abs=0.04)
+    assert fld.log_density_at(pts)[-1] > fld.log_floor + 0.1
+    assert LikelihoodField(RECT, max_range_m=15.0).log_density_at(pts)[-1] == fld.log_floor
+
+
 def test_field_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError, match="z_wide"):
+        LikelihoodField(RECT, z_wide=-0.1)
+    with pytest.raises(ValueError, match="sigma_wide_m"):
+        LikelihoodField(RECT, z_wide=0.05, sigma_wide_m=0.0)
     with pytest.raises(ValueError, match="sigma_hit_m"):
         LikelihoodField(RECT, sigma_hit_m=0.0)
     with pytest.raises(ValueError, match="tempering_k"):
@@ -293,6 +311,35 @@ def test_a_sector_with_short_echoes_is_no_kidnap(rect_field: LikelihoodField, tr
             pf.predict(MotionInput.zero(), t)
             pf.update_echoes(sector(truth + np.array([0.0, 1.0, 0.0]), 0), t)
         assert pf.counters["injections"] > 0 or pf._pending_injection > 0
+
+
+@pytest.mark.parametrize("z_wide, back_at_least, back_at_most", [(0.0, 0, 2), (0.05, 5, 5)])
+def test_a_cloud_metres_off_comes_back_with_the_wide_term(z_wide: float, back_at_least: int,
+                                                          back_at_most: int) -> None:
+    """A cloud 2 m short along the pool (σ 0.5 m: drifting), echoes of the end wall ahead only,
+    5 seeds, 3 updates: with the hit term alone every echo sits on the floor for nearly every
+    particle and only clouds with a stray particle near the truth come back (measured: 2 of 5);
+    the wide term (σ 1 m) says which way the wall is and all come back within 0.1 m (measured: by
+    the second update). Injection is off, so only the likelihood can do it."""
+    fld = LikelihoodField(RECT, max_range_m=15.0, tempering_k=2.0, z_wide=z_wide)
+    truth = np.array([21.0, 3.5, 0.0])
+    P = np.diag([0.5, 0.03, 0.005, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
+    x0 = np.r_[truth + [-2.0, 0.0, 0.0], np.zeros(6)]
+    b = np.linspace(-0.4, 0.4, 10)  # towards the x = 25 wall, 4 m ahead
+    r0, _, _ = RECT.raycast(truth[:2], b, 15.0)
+    back = 0
+    for seed in range(5):
+        pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(41 + 10 * seed),
+                               fld, belief=Belief(0, x0, P), max_injection_fraction=0.0,
+                               min_injection_fraction=0.0)
+        rng = np.random.default_rng(42 + 10 * seed)
+        for _ in range(3):
+            r = r0 + 0.02 * rng.standard_normal(len(b))
+            t = pf.t_ns + HALF_S_NS
+            pf.predict(MotionInput.zero(), t)
+            assert pf.update_echoes(np.c_[r * np.cos(b), r * np.sin(b)], t).accepted
+        back += pose_error(pf, truth)[0] < 0.1
+    assert back_at_least <= back <= back_at_most, back
 
 
 def test_implausible_particles_are_replaced_or_clipped() -> None:

@@ -6,16 +6,21 @@ An echo point ``p_b`` (body frame FRD, m) seen from a pose ``(t, ψ)`` lies at
 ``p = t + R(ψ) p_b`` in the map frame (:func:`sonar.geometry.rotation`). Its likelihood is the
 mixture of a hit on the nearest reflecting segment and a uniform return over the range::
 
-    p(p_b | t, ψ) = z_hit · N(d(p); 0, σ_hit) + z_rand / max_range_m
+    p(p_b | t, ψ) = z_hit · N(d(p); 0, σ_hit) + z_wide · N(d(p); 0, σ_wide) + z_rand / max_range_m
     N(d; 0, σ)    = exp(−d² / 2σ²) / (√(2π) σ)
 
-with ``d(p)`` the distance from ``p`` to the nearest wall or obstacle segment of the map (both are
-densities over one metre of range, so the mixture is a proper density in ``d``). Points are
+with ``d(p)`` the distance from ``p`` to the nearest wall or obstacle segment of the map (all are
+densities over one metre of range, so the mixture is a proper density in ``d``). The *wide* hit
+term (``z_wide``, default 0: AMCL's model) is for a cloud that has drifted metres off between
+sightings of a wall: with the hit term alone every echo of that wall then sits on the flat
+``z_rand`` floor for every particle, the update carries no information and the cloud never comes
+back; the wide term still says which way the wall is. Points are
 treated as independent and their log-likelihoods summed; because neighbouring beams of a scanning
 sonar share the same wall and attitude errors, the sum is *tempered* by ``1 / tempering_k``
 (``k`` neighbouring echoes count as one independent observation; ``k = 1`` is the plain product).
-A point outside the grid (farther than ``max(margin_m, 6 σ_hit)`` outside the pool's bounding
-box, where the hit term has vanished) gets the ``z_rand`` floor ``log(z_rand / max_range_m)``.
+A point outside the grid (farther than ``max(margin_m, 6 σ_hit, 3 σ_wide)`` outside the pool's
+bounding box, where the hit terms have (nearly) vanished) gets the ``z_rand`` floor
+``log(z_rand / max_range_m)``.
 
 Grid
 ----
@@ -118,6 +123,8 @@ class LikelihoodField:
     z_hit, z_rand
         Mixture weights of the hit and uniform components (``z_hit + z_rand`` need not be 1;
         only their ratio and the resulting log-likelihood scale matter).
+    z_wide, sigma_wide_m
+        Weight and standard deviation (m) of the wide hit component (0: none).
     max_range_m
         Sonar range (m) over which the uniform component spreads.
     margin_m
@@ -152,6 +159,8 @@ class LikelihoodField:
     sigma_hit_m: float = 0.10
     z_hit: float = 0.9
     z_rand: float = 0.1
+    z_wide: float = 0.0
+    sigma_wide_m: float = 1.0
     max_range_m: float = 5.0
     margin_m: float = 1.0
     tempering_k: float = 1.0
@@ -177,6 +186,7 @@ class LikelihoodField:
         checks = {
             "resolution_m": self.resolution_m,
             "sigma_hit_m": self.sigma_hit_m,
+            "sigma_wide_m": self.sigma_wide_m,
             "max_range_m": self.max_range_m,
         }
         for name, v in checks.items():
@@ -184,6 +194,8 @@ class LikelihoodField:
                 raise ValueError(f"{name} must be positive and finite, got {v!r}")
         if not (math.isfinite(self.z_hit) and self.z_hit >= 0):
             raise ValueError(f"z_hit must be ≥ 0, got {self.z_hit!r}")
+        if not (math.isfinite(self.z_wide) and self.z_wide >= 0):
+            raise ValueError(f"z_wide must be ≥ 0, got {self.z_wide!r}")
         if not (math.isfinite(self.z_rand) and self.z_rand > 0):
             raise ValueError(f"z_rand must be > 0 (it is the floor), got {self.z_rand!r}")
         if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
@@ -199,8 +211,10 @@ class LikelihoodField:
 
         h = self.resolution_m
         segs = self.pool.segments_m
-        # The outer rings hold the floor, so the grid must reach where the hit term has vanished.
-        margin = max(self.margin_m, 6.0 * self.sigma_hit_m) + 2.0 * h
+        # The outer rings hold the floor, so the grid must reach where the hit terms have vanished
+        # (the wide one to 3 σ, 1 % of its peak).
+        wide = 3.0 * self.sigma_wide_m if self.z_wide > 0 else 0.0
+        margin = max(self.margin_m, 6.0 * self.sigma_hit_m, wide) + 2.0 * h
         lo = segs.reshape(-1, 2).min(axis=0) - margin
         hi = segs.reshape(-1, 2).max(axis=0) + margin
         shape = np.ceil((hi - lo) / h).astype(int) + 1
@@ -248,9 +262,11 @@ class LikelihoodField:
 
     # ------------------------------------------------------------------ per-point queries
     def _mixture_log_density(self, d_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        s = self.sigma_hit_m
-        hit = self.z_hit * np.exp(-0.5 * (d_m / s) ** 2) / (math.sqrt(2.0 * math.pi) * s)
-        return np.asarray(np.log(hit + self.z_rand / self.max_range_m))
+        dens = np.full(np.shape(d_m), self.z_rand / self.max_range_m)
+        for z, s in ((self.z_hit, self.sigma_hit_m), (self.z_wide, self.sigma_wide_m)):
+            if z > 0:
+                dens = dens + z * np.exp(-0.5 * (d_m / s) ** 2) / (math.sqrt(2.0 * math.pi) * s)
+        return np.asarray(np.log(dens))
 
     def exact_log_density(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
         """The mixture log-density at map points from the exact segment distance (no grid)."""

@@ -555,12 +555,18 @@ class NavigationPipeline:
     def with_particle_filter(
         cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
         noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
-        tempering_k: float = 2.0, **pf_kw: Any,
+        tempering_k: float = 2.0, z_wide: float = 0.05, sigma_wide_m: float = 1.0,
+        **pf_kw: Any,
     ) -> NavigationPipeline:
         """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
         likelihood field of the config's pool over ``range_m`` (``tempering_k``: neighbouring
-        echoes share their errors, so their log-likelihoods are tempered)."""
-        field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k)
+        echoes share their errors, so their log-likelihoods are tempered; ``z_wide``,
+        ``sigma_wide_m``: the field's wide hit term, which brings back a cloud that has drifted
+        metres along the pool between two sightings of an end wall: without it, with the motion
+        noise derived from the sensors, a still vehicle's cloud ran off at up to 2 m/s and never
+        recovered in kidnap seeds 10 and 19 and a static run)."""
+        field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k,
+                                z_wide=z_wide, sigma_wide_m=sigma_wide_m)
         est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
         return cls(config, est)
 
