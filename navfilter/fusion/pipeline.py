@@ -563,8 +563,8 @@ class NavigationPipeline:
         echoes share their errors, so their log-likelihoods are tempered; ``z_wide``,
         ``sigma_wide_m``: the field's wide hit term, which brings back a cloud that has drifted
         metres along the pool between two sightings of an end wall: without it, with the motion
-        noise derived from the sensors, a still vehicle's cloud ran off at up to 2 m/s and never
-        recovered in kidnap seeds 10 and 19 and a static run)."""
+        noise derived from the sensors, a still vehicle's cloud ran off at up to 2 m/s, kidnap
+        seed 10 never recovered and a static run was lost, of 20 seeds each)."""
         field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k,
                                 z_wide=z_wide, sigma_wide_m=sigma_wide_m)
         est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
