@@ -65,7 +65,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from navfilter.core.ekf import EkfEstimator
-from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import Measurement, WallLine
 from navfilter.core.motion import ImuDrivenPlanar, ImuMotionNoise, MotionInput
 from navfilter.core.pf import ParticleEstimator
@@ -348,12 +347,15 @@ def ekf_steps_per_s(n: int = 20000) -> float:
 def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tuple[float, float]:
     """Median PF ``update_echoes`` and ``predict`` time (ms) on a converged cloud."""
     pool = get_scenario("lawnmower").pool
-    fld = LikelihoodField(pool, max_range_m=15.0, tempering_k=2.0, z_wide=0.05)  # the pipeline's
     x = np.zeros(DIM)
     x[[State.X, State.Y]] = [12.0, 3.5]
     P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
-    pf = ParticleEstimator(ImuDrivenPlanar(motion_noise()), n_particles,
-                           np.random.default_rng(1), fld, belief=Belief(0, x, P))
+    # The particle filter (and its likelihood field) as the pipeline builds it.
+    pf = NavigationPipeline.with_particle_filter(
+        PipelineConfig.for_particle_filter(pool), n_particles, np.random.default_rng(1),
+        motion_noise(), range_m=15.0).estimator
+    assert isinstance(pf, ParticleEstimator)
+    pf.init_from(Belief(0, x, P))
     b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
     r, _, _ = pool.raycast(x[:2], b, 15.0)
     ok = np.isfinite(r)
