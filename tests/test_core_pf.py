@@ -342,6 +342,92 @@ def test_a_cloud_metres_off_comes_back_with_the_wide_term(z_wide: float, back_at
     assert back_at_least <= back <= back_at_most, back
 
 
+@pytest.fixture(scope="module")
+def tracking_field() -> LikelihoodField:
+    """The pipeline's tracking field of the rectangle (σ 0.03 m, k 3) at 1.5 cm."""
+    return LikelihoodField(RECT, max_range_m=15.0, sigma_hit_m=0.03, resolution_m=0.015,
+                           tempering_k=3.0)
+
+
+def _sector(truth: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """The ``k``-th sector of a turning sonar (10 beams over 0.3 rad, 0.35 rad per sector) seen
+    from ``truth``, ranges with the simulated echoes' error structure: a common part of 0.019 m
+    per sector and 0.019 m per echo (measured at the true pose: core σ 0.027 m, neighbours
+    correlated)."""
+    b = k * 0.35 + np.linspace(0.0, 0.3, 10)
+    r, _, _ = RECT.raycast(truth[:2], b + truth[2], 15.0)
+    r = r + 0.019 * rng.standard_normal() + 0.019 * rng.standard_normal(10)
+    ok = np.isfinite(r)
+    return np.c_[r[ok] * np.cos(b[ok]), r[ok] * np.sin(b[ok])]
+
+
+@pytest.mark.parametrize("tracking, lo, hi", [(False, 0.0, 0.6), (True, 0.8, 4.0)])
+def test_the_tracking_field_gives_an_honest_covariance(tracking_field: LikelihoodField,
+                                                       tracking: bool, lo: float, hi: float
+                                                       ) -> None:
+    """A still vehicle, 40 sectors; the mean position NEES (2 dof: 2 when σ is honest) over the
+    last 20 updates of 10 seeds. AMCL's σ_hit 0.1 m (k = 2) credits a sector with 0.045 m
+    against the 0.02 m it knows: the cloud is far too wide (measured 0.25). The tracking field
+    (σ 0.03 m, k = 3) after 5 calm updates: measured 1.49."""
+    acq = LikelihoodField(RECT, max_range_m=15.0, tempering_k=2.0)
+    truth = np.array([13.0, 2.5, math.radians(20.0)])
+    P = np.diag([0.1, 0.1, 0.01, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
+    nees = []
+    for seed in range(10):
+        rng = np.random.default_rng(100 + seed)
+        x0 = np.r_[truth + rng.multivariate_normal(np.zeros(3), P[:3, :3]), np.zeros(6)]
+        pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(200 + seed), acq,
+                               belief=Belief(0, x0, P),
+                               tracking_field=tracking_field if tracking else None,
+                               tracking_after=5)
+        for k in range(40):
+            t = pf.t_ns + HALF_S_NS
+            pf.predict(MotionInput.zero(), t)
+            rep = pf.update_echoes(_sector(truth, k, rng), t)
+            assert rep.accepted and ("tracking field" in rep.reason) == (tracking and k >= 5)
+            if k >= 20:
+                b = pf.belief
+                e = b.x[:2] - truth[:2]
+                nees.append(float(e @ np.linalg.solve(b.P[:2, :2], e)))
+        assert pf.counters["injections"] == 0
+    assert lo <= np.mean(nees) <= hi, np.mean(nees)
+
+
+def test_the_tracking_field_hands_back_on_injection(rect_field: LikelihoodField,
+                                                    tracking_field: LikelihoodField) -> None:
+    """Calm updates count up to ``tracking_after``; a kidnap's injection hands the echoes back to
+    the acquisition field and restarts the count; snapshots keep it."""
+    truth = np.array([13.0, 2.5, math.radians(20.0)])
+    P = np.diag([0.03, 0.03, 0.005, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
+    pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(51), rect_field,
+                           belief=Belief(0, np.r_[truth, np.zeros(6)], P),
+                           tracking_field=tracking_field, tracking_after=3)
+    rng = np.random.default_rng(52)
+
+    def step(pose: np.ndarray, k: int) -> str:
+        t = pf.t_ns + HALF_S_NS
+        pf.predict(MotionInput.zero(), t)
+        rep = pf.update_echoes(_sector(pose, k, rng), t)
+        assert rep.accepted
+        return rep.reason
+
+    assert ["tracking field" in step(truth, k) for k in range(5)] == [False] * 3 + [True] * 2
+    snap = pf.snapshot()
+    kidnapped = truth + np.array([-6.0, 1.0, 0.0])
+    reasons = [step(kidnapped, k) for k in range(5, 25)]
+    first = next(i for i, r in enumerate(reasons) if "to inject" in r)
+    assert "tracking field" not in reasons[first + 1]  # the injection's update: acquisition
+    assert pf.counters["injections"] > 0
+    pf.restore(snap)
+    assert "tracking field" in step(truth, 5)
+    with pytest.raises(ValueError, match="tracking_after"):
+        ParticleEstimator(ImuDrivenPlanar(), 10, np.random.default_rng(0), rect_field,
+                          tracking_after=-1)
+    with pytest.raises(ValueError, match="tracking_field"):
+        ParticleEstimator(ImuDrivenPlanar(), 10, np.random.default_rng(0),
+                          tracking_field=tracking_field)
+
+
 def test_implausible_particles_are_replaced_or_clipped() -> None:
     """Particles beyond the speed or accelerometer-bias bounds are replaced by plausible ones
     after a predict (counted); when none is plausible the cloud is clipped to the bounds."""

@@ -108,6 +108,18 @@ def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np
     return np.asarray(np.hypot(r[..., 0], r[..., 1]))
 
 
+def _grid_segment_distance_m(xs_m: NDArray[np.float64], ys_m: NDArray[np.float64],
+                             segment_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`segment_distance_m` from the nodes ``(xs[i], ys[j])`` of a grid to one segment, as
+    an ``(nx, ny)`` array: the same formula on broadcast rows and columns, without the
+    ``(P, K, 2)`` temporaries (a 1.5 cm grid of the 25 × 7 m pool: 0.86 s → 0.1 s)."""
+    a, e = segment_m[0], segment_m[1] - segment_m[0]
+    wx, wy = (xs_m - a[0])[:, None], (ys_m - a[1])[None, :]
+    ee = float(e @ e)
+    tau = np.clip((wx * e[0] + wy * e[1]) / ee, 0.0, 1.0) if ee > 0 else np.zeros((1, 1))
+    return np.asarray(np.hypot(wx - tau * e[0], wy - tau * e[1]))
+
+
 @dataclass(frozen=True, eq=False)
 class LikelihoodField:
     """Precomputed likelihood field of ``pool`` for echo points (see the module docstring).
@@ -227,14 +239,12 @@ class LikelihoodField:
         ys = lo[1] + h * np.arange(ny)
         nodes = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
         n_walls = len(self.pool.polygon_m)
-        wall_d = np.empty(len(nodes))
-        obs_d = np.full(len(nodes), np.inf)
-        step = max(1, (1 << 22) // max(1, len(segs)))  # nodes per chunk: bounded (P, K, 2) temps
-        for s in range(0, len(nodes), step):
-            d = segment_distance_m(nodes[s : s + step], segs)
-            wall_d[s : s + step] = d[:, :n_walls].min(axis=1)
-            if len(segs) > n_walls:
-                obs_d[s : s + step] = d[:, n_walls:].min(axis=1)
+        wall_grid = np.full((nx, ny), np.inf)
+        obs_grid = np.full((nx, ny), np.inf)
+        for k, seg in enumerate(segs):
+            nearest = wall_grid if k < n_walls else obs_grid
+            np.minimum(nearest, _grid_segment_distance_m(xs, ys, seg), out=nearest)
+        wall_d, obs_d = wall_grid.ravel(), obs_grid.ravel()
         inside = self.pool.contains(nodes)
         log_floor = math.log(self.z_rand / self.max_range_m)
         log_density = self._mixture_log_density(np.minimum(wall_d, obs_d)).reshape(nx, ny)

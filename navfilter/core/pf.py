@@ -130,6 +130,23 @@ zeroed after an injection (that would forget the "localised" level right after a
 injection is capped per update, and it happens whenever due, not only when the ESS triggers a
 resampling (after a kidnap every particle is equally wrong, so the ESS stays high).
 
+Tracking likelihood
+-------------------
+The field that finds the cloud is not the one that says how much the echoes know. The simulated
+echoes sit about the walls, at the *true* pose, with a core σ of 0.027 m (2–3 % beyond 0.3 m:
+multipath, beam spread near a wall), neighbours correlated (ρ 0.3–0.4, a common part of
+0.018–0.021 m per update of 10 points): a 10-point update locates a wall to about 0.02 m. AMCL's
+σ_hit = 0.10 m with ``k = 2`` credits it with 0.045 m, so the converged cloud came out 1.5×
+too wide in σ (mean NEES 1.3–1.9 against the band's 2.02 over 20 seeds), and no motion-noise,
+resampling or roughening setting moved that (measured). Used from the start, the measured
+shape (σ 0.03–0.045 m) lost runs: a global initialisation's survivors carried a random
+accelerometer bias (−0.10 m/s², the truth +0.02) that nothing could select out any more, and the
+cloud ran off at 1.7 m/s (kidnap 17 of 20 back within 2 turns, one never). So the echoes are
+weighed by ``tracking_field`` only once the cloud has gone ``tracking_after`` echo updates at
+``n_particles`` without an injection (decided or made); any injection, a reset or a new cloud
+returns them to ``field``. The recovery statistic is always taken on ``field``, so the decision
+to inject does not change with the field in use.
+
 Plausible states
 ----------------
 After every predict, particles faster than ``max_particle_speed_mps`` (3 m/s) or with an
@@ -323,6 +340,7 @@ class ParticleSnapshot:
     heading_prior: tuple[float, float] | None
     pending_injection: int = 0
     depth_var_m2: float = 0.0
+    calm_updates: int = 0
 
 
 class ParticleEstimator:
@@ -373,6 +391,9 @@ class ParticleEstimator:
     move_kernel
         Kernel width ``h`` of the Metropolis–Hastings move that replaces the roughening of a
         converged cloud (see "Resampling"); 0 keeps the roughening everywhere.
+    tracking_field, tracking_after
+        The likelihood field that weighs the echoes once the cloud has gone ``tracking_after``
+        echo updates without an injection (see "Tracking likelihood"); None: ``field`` always.
     max_accel_mps2, max_rate_rad_s, max_vz_mps
         Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
         input, as :class:`~navfilter.core.ekf.EkfEstimator` does.
@@ -406,6 +427,8 @@ class ParticleEstimator:
         max_rate_rad_s: float = 10.0,
         max_vz_mps: float = 10.0,
         move_kernel: float = 0.5,
+        tracking_field: LikelihoodField | None = None,
+        tracking_after: int = 20,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
@@ -474,6 +497,14 @@ class ParticleEstimator:
         if not (math.isfinite(move_kernel) and move_kernel >= 0):
             raise ValueError(f"move_kernel must be ≥ 0, got {move_kernel!r}")
         self.move_kernel = float(move_kernel)
+        if int(tracking_after) != tracking_after or tracking_after < 0:
+            raise ValueError(f"tracking_after must be an integer ≥ 0, got {tracking_after!r}")
+        if tracking_field is not None and field is None:
+            raise ValueError("a tracking_field needs the field it takes over from")
+        self.tracking_field = tracking_field
+        self.tracking_after = int(tracking_after)
+        self._calm = 0
+        """Echo updates in a row without an injection (decided or made) at ``n_particles``."""
         self.last_stages = 0
         """Progressive-correction stages of the last update."""
         self._last_ll: NDArray[np.float64] | None = None
@@ -602,7 +633,7 @@ class ParticleEstimator:
         """The full filter state (copies), for :meth:`restore`."""
         return ParticleSnapshot(self._t_ns, self._x.copy(), self._logw.copy(), self.w_slow,
                                 self.w_fast, self._heading_prior, self._pending_injection,
-                                self._depth_var)
+                                self._depth_var, self._calm)
 
     def restore(self, s: ParticleSnapshot) -> None:
         """Return to a :meth:`snapshot` (not counted as a reset)."""
@@ -613,6 +644,7 @@ class ParticleEstimator:
         self._heading_prior = s.heading_prior
         self._pending_injection = s.pending_injection
         self._depth_var = s.depth_var_m2
+        self._calm = s.calm_updates
         self._changed()
 
     # Initialisation ------------------------------------------------------------------------
@@ -665,6 +697,7 @@ class ParticleEstimator:
         self._t_ns = int(t_ns)
         self.w_slow = self.w_fast = 0.0
         self._pending_injection = 0
+        self._calm = 0
         self._changed()
 
     def global_init(
@@ -957,6 +990,9 @@ class ParticleEstimator:
                                 math.nan)
         self._counters["echo_updates"] += 1
         field = self.field
+        if (self.tracking_field is not None and self._calm >= self.tracking_after
+                and len(self._x) == self.n_particles):
+            field = self.tracking_field
         ll = field.log_likelihood(pts, self._x)
         # Recovery statistic of the cloud as it stands (before any injection, so that injected
         # particles cannot sustain their own injection): weighted mean of the per-point
@@ -1000,6 +1036,8 @@ class ParticleEstimator:
             if frac < self.min_injection_fraction:
                 frac = 0.0
         self._pending_injection = int(self.rng.binomial(len(self._x), frac)) if frac > 0 else 0
+        calm = not (injected or self._pending_injection or len(self._x) > self.n_particles)
+        self._calm = self._calm + 1 if calm else 0
         ess = self.ess
         resampled = self._maybe_resample(
             None if prior is None else (evaluate, prior))
@@ -1007,6 +1045,7 @@ class ParticleEstimator:
                   f"{self.w_fast / self.w_slow if self.w_slow > 0 else math.nan:.3f}, ESS {ess:.0f}"
                   f"{f', {self.last_stages} stages' if self.last_stages > 1 else ''}"
                   f"{', resampled' if resampled else ''}"
+                  f"{', tracking field' if field is self.tracking_field else ''}"
                   f"{f', injected {injected}' if injected else ''}"
                   f"{f', {self._pending_injection} to inject' if self._pending_injection else ''}")
         return UpdateReport(t_ns, "echoes", True, reason, empty_y, empty_s, math.nan)

@@ -162,6 +162,11 @@ __all__ = [
 ]
 
 NS = 1_000_000_000
+TRACKING_SIGMA_M = 0.03
+"""σ_hit of the particle filter's tracking likelihood (m): the simulated echoes' spread about the
+walls at the true pose (core σ 0.027 m; :mod:`navfilter.core.pf`, "Tracking likelihood")."""
+TRACKING_K = 3.0
+"""Tempering of the tracking likelihood: neighbouring echoes share a third of their variance."""
 Event = AttitudeSample | ImuSample | DepthSample | Ping | Measurement
 
 
@@ -556,6 +561,7 @@ class NavigationPipeline:
         cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
         noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
         tempering_k: float = 2.0, z_wide: float = 0.05, sigma_wide_m: float = 1.0,
+        tracking_sigma_m: float | None = TRACKING_SIGMA_M, tracking_k: float = TRACKING_K,
         **pf_kw: Any,
     ) -> NavigationPipeline:
         """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
@@ -564,9 +570,17 @@ class NavigationPipeline:
         ``sigma_wide_m``: the field's wide hit term, which brings back a cloud that has drifted
         metres along the pool between two sightings of an end wall: without it, with the motion
         noise derived from the sensors, a still vehicle's cloud ran off at up to 2 m/s, kidnap
-        seed 10 never recovered and a static run was lost, of 20 seeds each)."""
+        seed 10 never recovered and a static run was lost, of 20 seeds each;
+        ``tracking_sigma_m``, ``tracking_k``: the tracking field that weighs the echoes of a
+        converged cloud with the information they carry, at a grid of ``σ / 2``, None for none:
+        :mod:`navfilter.core.pf`, "Tracking likelihood")."""
         field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k,
                                 z_wide=z_wide, sigma_wide_m=sigma_wide_m)
+        if tracking_sigma_m is not None:
+            pf_kw.setdefault("tracking_field", LikelihoodField(
+                config.pool, resolution_m=min(field.resolution_m, tracking_sigma_m / 2.0),
+                sigma_hit_m=tracking_sigma_m, max_range_m=range_m, tempering_k=tracking_k,
+                z_wide=z_wide, sigma_wide_m=sigma_wide_m))
         est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
         return cls(config, est)
 
