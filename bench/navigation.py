@@ -27,12 +27,13 @@ the velocity too); "EKFr" the same with the rotation-only first fix (``fix_motio
 the default until the relinearised de-skew: it keeps the dead-reckoned velocity);
 "EKFe" the EKF on each ping's echo, matched to the wall the map predicts
 (``ekf_sonar="echoes"``, every third ping); "PF" the particle filter (5 000 particles) on the
-per-beam echoes of 20-grad sectors.
+per-beam echoes of 20-grad sectors, weighed by the tracking likelihood once its cloud is calm
+(:mod:`navfilter.core.pf`, "Tracking likelihood").
 
 Then the speeds: EKF predict+update steps per second, particle-filter update time at 2 000 and
-10 000 particles, and the whole pipeline on the simulated lawnmower with 5 000 particles as a
-multiple of real time: as the Monte Carlo's workers ran it (they share the cores and caches) and
-alone in this process afterwards (lawnmower seed 0, median of 3).
+10 000 particles (with either field), and the whole pipeline on the simulated lawnmower with
+5 000 particles as a multiple of real time: as the Monte Carlo's workers ran it (they share the
+cores and caches) and alone in this process afterwards (lawnmower seed 0, median of 3).
 
     .venv/bin/python bench/navigation.py --seeds 20 --workers 2
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
@@ -344,8 +345,10 @@ def ekf_steps_per_s(n: int = 20000) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tuple[float, float]:
-    """Median PF ``update_echoes`` and ``predict`` time (ms) on a converged cloud."""
+def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20,
+                 tracking: bool = True) -> tuple[float, float]:
+    """Median PF ``update_echoes`` and ``predict`` time (ms) on a converged cloud, its echoes
+    weighed by the tracking field (``tracking``, as a calm cloud's are) or the acquisition one."""
     pool = get_scenario("lawnmower").pool
     x = np.zeros(DIM)
     x[[State.X, State.Y]] = [12.0, 3.5]
@@ -353,7 +356,7 @@ def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20) -> tup
     # The particle filter (and its likelihood field) as the pipeline builds it.
     pf = NavigationPipeline.with_particle_filter(
         PipelineConfig.for_particle_filter(pool), n_particles, np.random.default_rng(1),
-        motion_noise(), range_m=15.0).estimator
+        motion_noise(), range_m=15.0, tracking_after=0 if tracking else repeats + 1).estimator
     assert isinstance(pf, ParticleEstimator)
     pf.init_from(Belief(0, x, P))
     b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
@@ -404,7 +407,9 @@ def main(argv: list[str] | None = None) -> None:
           f"20 000; {rates[0]:,.0f}–{rates[-1]:,.0f})")
     for n in (2000, 10000):
         up, pr = pf_update_ms(n)
-        print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms, predict {pr:.2f} ms")
+        up_acq, _ = pf_update_ms(n, tracking=False)
+        print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms (tracking field; "
+              f"acquisition field {up_acq:.2f} ms), predict {pr:.2f} ms")
     if "lawnmower" in results:
         pf_runs = results["lawnmower"]["PF"]
         rt = statistics.mean(r.runtime_s for r in pf_runs)
