@@ -42,10 +42,12 @@ point–segment distance, no rasterisation). Two arrays are kept:
 A rasterised map with ``scipy.ndimage.distance_transform_edt`` was measured as the alternative
 (``bench/pf_speed.py`` prints both). At 5 cm it builds in 2–3 ms but is only accurate to about
 half a cell (walls snapped to nodes): 99th percentile error within 0.3 m of the walls 25 mm, max
-28–33 mm. The exact node distances take 40–75 ms to build for the 25 × 7 m pool (once, at
-start-up) and, interpolated, are within 0.1 mm (rectangle) and 1.1 mm (L-shaped pool) at the
-99th percentile near the walls, 11–21 mm at worst (at vertices, where the distance is a cone
-that bilinear interpolation rounds off).
+28–33 mm. The exact node distances (per segment, on the grid's rows and columns) and the field
+take 60 ms to build at 5 cm for the 25 × 7 m pool and 0.6 s at the tracking field's 1.5 cm
+(once, at start-up; measured while the machine also ran a benchmark) and, interpolated, are
+within 0.1 mm (rectangle) and 1.1 mm (L-shaped pool) at the 99th percentile near the walls,
+11–21 mm at worst (at vertices, where the distance is a cone that bilinear interpolation rounds
+off).
 
 Cost
 ----
