@@ -61,6 +61,8 @@ def test_overrides_and_set():
         ({("mavlink", "streams_hz"): {"ATTITUDE": -1}}, "mavlink.streams_hz.ATTITUDE"),
         ({("filter", "compass_sigma_rad"): "x"}, "filter.compass_sigma_rad"),
         ({("filter", "wall_sigma_m"): -1.0}, "wall_sigma_m"),
+        ({("filter", "pf_tracking_sigma_m"): -0.03}, "pf_tracking_sigma_m"),
+        ({("filter", "pf_tracking_k"): 0.5}, "pf_tracking_k"),
         ({("filter", "type"): "ukf"}, "filter.type"),
         ({("initial", "xy_m"): [100, 3]}, "outside the map"),
         ({("output", "rate_hz"): 2}, "output.rate_hz"),
@@ -82,3 +84,18 @@ def test_unknown_section_and_missing_file(tmp_path):
         load_run_config(tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
         parse_set("filter")
+
+
+@pytest.mark.parametrize("sigma", [0.03, 0.06, 0.0])
+def test_pf_tracking_field_comes_from_the_config(sigma):
+    """``filter.pf_tracking_sigma_m`` (a real sonar's echo spread) makes the particle filter's
+    tracking field, at a grid of σ / 2; 0 leaves AMCL's field alone."""
+    from navfilter.runtime.navigator import build_pipeline
+
+    cfg = load_run_config(EXAMPLE, {("filter", "type"): "pf", ("filter", "particles"): 100,
+                                    ("filter", "pf_tracking_sigma_m"): sigma})
+    field = build_pipeline(cfg).estimator.tracking_field
+    if sigma == 0.0:
+        assert field is None
+    else:
+        assert (field.sigma_hit_m, field.tempering_k, field.resolution_m) == (sigma, 3.0, sigma / 2)

@@ -162,11 +162,6 @@ __all__ = [
 ]
 
 NS = 1_000_000_000
-TRACKING_SIGMA_M = 0.03
-"""σ_hit of the particle filter's tracking likelihood (m): the simulated echoes' spread about the
-walls at the true pose (core σ 0.027 m; :mod:`navfilter.core.pf`, "Tracking likelihood")."""
-TRACKING_K = 3.0
-"""Tempering of the tracking likelihood: neighbouring echoes share a third of their variance."""
 Event = AttitudeSample | ImuSample | DepthSample | Ping | Measurement
 
 
@@ -333,6 +328,11 @@ class PipelineConfig:
     pf_unfixed_sigma_m: float = 0.6
     pf_lost_quality: float = 0.3
     pf_velocity_sigma_mps: float = 0.05
+    # The likelihood that weighs a calm cloud's echoes (navfilter.core.pf, "Tracking
+    # likelihood"): σ_hit (m; the simulated echoes' core spread about the walls at the true pose
+    # is 0.027 m; a real sonar's may be wider: measure it) and tempering. 0: AMCL's field always.
+    pf_tracking_sigma_m: float = 0.03
+    pf_tracking_k: float = 3.0
     # A prior pose (the run config's [initial]); None: global localization.
     initial_xy_m: tuple[float, float] | None = None
     initial_sigma_m: float = 1.0
@@ -353,6 +353,7 @@ class PipelineConfig:
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
                         "corner_sigma_m", "wall_end_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
+                        "pf_tracking_sigma_m",
                         "floor_settled_velocity_sigma_mps", "floor_min_angle_scale",
                         "wall_end_rest_sigma_m",
                         "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps", "deskew_relinearise_m")
@@ -388,6 +389,8 @@ class PipelineConfig:
                              f"got {self.fix_motion!r}, {self.fix_iterations!r}")
         if self.time_jump_accept < 1:
             raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
+        if not (math.isfinite(self.pf_tracking_k) and self.pf_tracking_k >= 1):
+            raise ValueError(f"PipelineConfig.pf_tracking_k must be ≥ 1, got {self.pf_tracking_k!r}")
 
     @staticmethod
     def for_particle_filter(pool: PoolMap, **kw: Any) -> PipelineConfig:
@@ -561,7 +564,6 @@ class NavigationPipeline:
         cls, config: PipelineConfig, n_particles: int, rng: np.random.Generator,
         noise: ImuMotionNoise | None = None, *, range_m: float = 15.0,
         tempering_k: float = 2.0, z_wide: float = 0.05, sigma_wide_m: float = 1.0,
-        tracking_sigma_m: float | None = TRACKING_SIGMA_M, tracking_k: float = TRACKING_K,
         **pf_kw: Any,
     ) -> NavigationPipeline:
         """A pipeline around a fresh :class:`~navfilter.core.pf.ParticleEstimator` with a
@@ -570,17 +572,18 @@ class NavigationPipeline:
         ``sigma_wide_m``: the field's wide hit term, which brings back a cloud that has drifted
         metres along the pool between two sightings of an end wall: without it, with the motion
         noise derived from the sensors, a still vehicle's cloud ran off at up to 2 m/s, kidnap
-        seed 10 never recovered and a static run was lost, of 20 seeds each;
-        ``tracking_sigma_m``, ``tracking_k``: the tracking field that weighs the echoes of a
-        converged cloud with the information they carry, at a grid of ``σ / 2``, None for none:
-        :mod:`navfilter.core.pf`, "Tracking likelihood")."""
+        seed 10 never recovered and a static run was lost, of 20 seeds each). The config's
+        ``pf_tracking_sigma_m`` and ``pf_tracking_k`` make the tracking field (grid ``σ / 2``)
+        that weighs a calm cloud's echoes with the information they carry
+        (:mod:`navfilter.core.pf`, "Tracking likelihood")."""
         field = LikelihoodField(config.pool, max_range_m=range_m, tempering_k=tempering_k,
                                 z_wide=z_wide, sigma_wide_m=sigma_wide_m)
-        if tracking_sigma_m is not None:
+        sigma = config.pf_tracking_sigma_m
+        if sigma > 0:
             pf_kw.setdefault("tracking_field", LikelihoodField(
-                config.pool, resolution_m=min(field.resolution_m, tracking_sigma_m / 2.0),
-                sigma_hit_m=tracking_sigma_m, max_range_m=range_m, tempering_k=tracking_k,
-                z_wide=z_wide, sigma_wide_m=sigma_wide_m))
+                config.pool, resolution_m=min(field.resolution_m, sigma / 2.0), sigma_hit_m=sigma,
+                max_range_m=range_m, tempering_k=config.pf_tracking_k, z_wide=z_wide,
+                sigma_wide_m=sigma_wide_m))
         est = ParticleEstimator(ImuDrivenPlanar(noise), n_particles, rng, field, **pf_kw)
         return cls(config, est)
 
