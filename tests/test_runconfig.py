@@ -62,6 +62,7 @@ def test_overrides_and_set():
         ({("filter", "compass_sigma_rad"): "x"}, "filter.compass_sigma_rad"),
         ({("filter", "wall_sigma_m"): -1.0}, "wall_sigma_m"),
         ({("filter", "pf_tracking_sigma_m"): -0.03}, "pf_tracking_sigma_m"),
+        ({("filter", "pf_tracking_sigma_m"): 0.001}, "pf_tracking_sigma_m must be 0 (off) or ≥ 0.01"),
         ({("filter", "pf_tracking_k"): 0.5}, "pf_tracking_k"),
         ({("filter", "type"): "ukf"}, "filter.type"),
         ({("initial", "xy_m"): [100, 3]}, "outside the map"),

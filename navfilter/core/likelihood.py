@@ -114,7 +114,7 @@ def _grid_segment_distance_m(xs_m: NDArray[np.float64], ys_m: NDArray[np.float64
                              segment_m: NDArray[np.float64]) -> NDArray[np.float64]:
     """:func:`segment_distance_m` from the nodes ``(xs[i], ys[j])`` of a grid to one segment, as
     an ``(nx, ny)`` array: the same formula on broadcast rows and columns, without the
-    ``(P, K, 2)`` temporaries (a 1.5 cm grid of the 25 × 7 m pool: 0.86 s → 0.1 s)."""
+    ``(P, K, 2)`` temporaries (a 1.5 cm grid of the 25 × 7 m pool: 1.08 s → 0.15 s, side by side)."""
     a, e = segment_m[0], segment_m[1] - segment_m[0]
     wx, wy = (xs_m - a[0])[:, None], (ys_m - a[1])[None, :]
     ee = float(e @ e)

@@ -391,6 +391,9 @@ class PipelineConfig:
             raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
         if not (math.isfinite(self.pf_tracking_k) and self.pf_tracking_k >= 1):
             raise ValueError(f"PipelineConfig.pf_tracking_k must be ≥ 1, got {self.pf_tracking_k!r}")
+        if 0 < self.pf_tracking_sigma_m < 0.01:  # its grid is σ / 2
+            raise ValueError(f"PipelineConfig.pf_tracking_sigma_m must be 0 (off) or ≥ 0.01 m, got "
+                             f"{self.pf_tracking_sigma_m!r}")
 
     @staticmethod
     def for_particle_filter(pool: PoolMap, **kw: Any) -> PipelineConfig:
