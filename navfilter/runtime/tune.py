@@ -186,12 +186,13 @@ BUILTIN_SPACES: dict[str, tuple[Param, ...]] = {
         _f("damping_per_s", 0.01, 1.0),
     ),
     # Particle-filter defaults (PipelineConfig.for_particle_filter, runconfig): 5000 particles,
-    # 0.05 m/s, 0.3 m, 0.3, 20 grad, 0.5°, 0.997.
+    # 0.05 m/s, 0.3 m, 0.3, 0.03 m, 20 grad, 0.5°, 0.997.
     "pf": (
         Param("particles", "int", 1000, 10000, log=True),
         _f("pf_velocity_sigma_mps", 0.005, 0.3),
         _f("pf_fixed_sigma_m", 0.1, 1.0),
         _f("pf_lost_quality", 0.1, 0.6, log=False),
+        _f("pf_tracking_sigma_m", 0.01, 0.15),
         Param("sector_grad", "int", 10, 50),
         _f("compass_sigma_rad", math.radians(0.05), math.radians(5.0)),
         _f("gate_probability", 0.95, 0.9999, log=False),
