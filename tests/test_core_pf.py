@@ -368,7 +368,8 @@ def test_the_tracking_field_gives_an_honest_covariance(tracking_field: Likelihoo
     """A still vehicle, 40 sectors; the mean position NEES (2 dof: 2 when σ is honest) over the
     last 20 updates of 10 seeds. AMCL's σ_hit 0.1 m (k = 2) credits a sector with 0.045 m
     against the 0.02 m it knows: the cloud is far too wide (measured 0.25). The tracking field
-    (σ 0.03 m, k = 3) after 5 calm updates: measured 1.49."""
+    (σ 0.03 m, k = 3) after 5 calm updates: measured 1.49 (the velocity gate is opened: this is
+    about the field's information)."""
     acq = LikelihoodField(RECT, max_range_m=15.0, tempering_k=2.0)
     truth = np.array([13.0, 2.5, math.radians(20.0)])
     P = np.diag([0.1, 0.1, 0.01, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
@@ -379,7 +380,7 @@ def test_the_tracking_field_gives_an_honest_covariance(tracking_field: Likelihoo
         pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(200 + seed), acq,
                                belief=Belief(0, x0, P),
                                tracking_field=tracking_field if tracking else None,
-                               tracking_after=5)
+                               tracking_after=5, tracking_velocity_std_mps=1.0)
         for k in range(40):
             t = pf.t_ns + HALF_S_NS
             pf.predict(MotionInput.zero(), t)
@@ -396,7 +397,8 @@ def test_the_tracking_field_gives_an_honest_covariance(tracking_field: Likelihoo
 def test_the_tracking_field_hands_back_on_injection(rect_field: LikelihoodField,
                                                     tracking_field: LikelihoodField) -> None:
     """Calm updates count up to ``tracking_after``; a kidnap's injection hands the echoes back to
-    the acquisition field and restarts the count; snapshots keep it."""
+    the acquisition field and restarts the count; snapshots keep it; a cloud whose velocity is
+    still uncertain stays on the acquisition field."""
     truth = np.array([13.0, 2.5, math.radians(20.0)])
     P = np.diag([0.03, 0.03, 0.005, 0.01, 0.01, 0.01, 0.005, 0.005, 0.05]) ** 2
     pf = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(51), rect_field,
@@ -420,6 +422,17 @@ def test_the_tracking_field_hands_back_on_injection(rect_field: LikelihoodField,
     assert pf.counters["injections"] > 0
     pf.restore(snap)
     assert "tracking field" in step(truth, 5)
+    P_v = P.copy()
+    P_v[State.VX, State.VX] = P_v[State.VY, State.VY] = 0.1**2  # above the 0.03 m/s gate
+    unsure = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(53), rect_field,
+                               belief=Belief(0, np.r_[truth, np.zeros(6)], P_v),
+                               tracking_field=tracking_field, tracking_after=0)
+    t = unsure.t_ns + HALF_S_NS
+    unsure.predict(MotionInput.zero(), t)
+    assert "tracking field" not in unsure.update_echoes(_sector(truth, 0, rng), t).reason
+    with pytest.raises(ValueError, match="tracking_velocity_std_mps"):
+        ParticleEstimator(ImuDrivenPlanar(), 10, np.random.default_rng(0), rect_field,
+                          tracking_velocity_std_mps=0.0)
     with pytest.raises(ValueError, match="tracking_after"):
         ParticleEstimator(ImuDrivenPlanar(), 10, np.random.default_rng(0), rect_field,
                           tracking_after=-1)

@@ -143,9 +143,14 @@ shape (σ 0.03–0.045 m) lost runs: a global initialisation's survivors carried
 accelerometer bias (−0.10 m/s², the truth +0.02) that nothing could select out any more, and the
 cloud ran off at 1.7 m/s (kidnap 17 of 20 back within 2 turns, one never). So the echoes are
 weighed by ``tracking_field`` only once the cloud has gone ``tracking_after`` echo updates at
-``n_particles`` without an injection (decided or made); any injection, a reset or a new cloud
-returns them to ``field``. The recovery statistic is always taken on ``field``, so the decision
-to inject does not change with the field in use.
+``n_particles`` without an injection (decided or made) *and* its velocity is known (weighted
+σ of VX and VY at most ``tracking_velocity_std_mps``, 0.03 m/s; a still or cruising cloud's
+is ~0.02); any injection, a reset or a new cloud returns them to ``field``, and so does a
+velocity spread that grows again. Without the velocity condition the mid-pool figure-eight
+(end walls 6–18 m off) switched at 10 s with σ_v 0.06–0.15 m/s and drifted up to 1.6 m along the
+pool before an injection caught it (10 seeds: steady RMSE 0.174 m, 0.115 m with ``field``
+alone; with the condition 0.111 m). The recovery statistic is always taken on ``field``, so the
+decision to inject does not change with the field in use.
 
 Plausible states
 ----------------
@@ -391,9 +396,10 @@ class ParticleEstimator:
     move_kernel
         Kernel width ``h`` of the Metropolis–Hastings move that replaces the roughening of a
         converged cloud (see "Resampling"); 0 keeps the roughening everywhere.
-    tracking_field, tracking_after
+    tracking_field, tracking_after, tracking_velocity_std_mps
         The likelihood field that weighs the echoes once the cloud has gone ``tracking_after``
-        echo updates without an injection (see "Tracking likelihood"); None: ``field`` always.
+        echo updates without an injection and its velocity spread is at most
+        ``tracking_velocity_std_mps`` (see "Tracking likelihood"); None: ``field`` always.
     max_accel_mps2, max_rate_rad_s, max_vz_mps
         Inputs beyond these (absurd for a small ROV: 5 g, 570°/s, 10 m/s) are refused as bad
         input, as :class:`~navfilter.core.ekf.EkfEstimator` does.
@@ -429,6 +435,7 @@ class ParticleEstimator:
         move_kernel: float = 0.5,
         tracking_field: LikelihoodField | None = None,
         tracking_after: int = 20,
+        tracking_velocity_std_mps: float = 0.03,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
@@ -501,8 +508,12 @@ class ParticleEstimator:
             raise ValueError(f"tracking_after must be an integer ≥ 0, got {tracking_after!r}")
         if tracking_field is not None and field is None:
             raise ValueError("a tracking_field needs the field it takes over from")
+        if not (math.isfinite(tracking_velocity_std_mps) and tracking_velocity_std_mps > 0):
+            raise ValueError(f"tracking_velocity_std_mps must be > 0, got "
+                             f"{tracking_velocity_std_mps!r}")
         self.tracking_field = tracking_field
         self.tracking_after = int(tracking_after)
+        self.tracking_velocity_std_mps = float(tracking_velocity_std_mps)
         self._calm = 0
         """Echo updates in a row without an injection (decided or made) at ``n_particles``."""
         self.last_stages = 0
@@ -991,7 +1002,8 @@ class ParticleEstimator:
         self._counters["echo_updates"] += 1
         field = self.field
         if (self.tracking_field is not None and self._calm >= self.tracking_after
-                and len(self._x) == self.n_particles):
+                and len(self._x) == self.n_particles
+                and self._velocity_std() <= self.tracking_velocity_std_mps):
             field = self.tracking_field
         ll = field.log_likelihood(pts, self._x)
         # Recovery statistic of the cloud as it stands (before any injection, so that injected
@@ -1049,6 +1061,13 @@ class ParticleEstimator:
                   f"{f', injected {injected}' if injected else ''}"
                   f"{f', {self._pending_injection} to inject' if self._pending_injection else ''}")
         return UpdateReport(t_ns, "echoes", True, reason, empty_y, empty_s, math.nan)
+
+    def _velocity_std(self) -> float:
+        """The cloud's larger weighted standard deviation of VX and VY (m/s)."""
+        w = np.exp(self._logw)
+        v = self._x[:, [State.VX, State.VY]]
+        e = v - _wsum(w, v)
+        return math.sqrt(float(np.max(_wsum(w, e * e))))
 
     def _trimmed_quality(self, pts: NDArray[np.float64]) -> float:
         """Recovery statistic robust to echoes the map cannot explain: over ``recovery_particles``
