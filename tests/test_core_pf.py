@@ -423,7 +423,7 @@ def test_the_tracking_field_hands_back_on_injection(rect_field: LikelihoodField,
     pf.restore(snap)
     assert "tracking field" in step(truth, 5)
     P_v = P.copy()
-    P_v[State.VX, State.VX] = P_v[State.VY, State.VY] = 0.1**2  # above the 0.03 m/s gate
+    P_v[State.VX, State.VX] = P_v[State.VY, State.VY] = 0.1**2  # above the 0.05 m/s gate
     unsure = ParticleEstimator(ImuDrivenPlanar(), 2000, np.random.default_rng(53), rect_field,
                                belief=Belief(0, np.r_[truth, np.zeros(6)], P_v),
                                tracking_field=tracking_field, tracking_after=0)

@@ -144,12 +144,13 @@ accelerometer bias (−0.10 m/s², the truth +0.02) that nothing could select ou
 cloud ran off at 1.7 m/s (kidnap 17 of 20 back within 2 turns, one never). So the echoes are
 weighed by ``tracking_field`` only once the cloud has gone ``tracking_after`` echo updates at
 ``n_particles`` without an injection (decided or made) *and* its velocity is known (weighted
-σ of VX and VY at most ``tracking_velocity_std_mps``, 0.03 m/s; a still or cruising cloud's
+σ of VX and VY at most ``tracking_velocity_std_mps``, 0.05 m/s; a still or cruising cloud's
 is ~0.02); any injection, a reset or a new cloud returns them to ``field``, and so does a
 velocity spread that grows again. Without the velocity condition the mid-pool figure-eight
 (end walls 6–18 m off) switched at 10 s with σ_v 0.06–0.15 m/s and drifted up to 1.6 m along the
 pool before an injection caught it (10 seeds: steady RMSE 0.174 m, 0.115 m with ``field``
-alone; with the condition 0.111 m). The recovery statistic is always taken on ``field``, so the
+alone; with the condition at 0.05 / 0.04 / 0.03 m/s: 0.114 / 0.112 / 0.111 m; the static run's
+NEES 2.33 / 2.20 / 2.13, so 0.03 kept a still cloud on ``field`` too often). The recovery statistic is always taken on ``field``, so the
 decision to inject does not change with the field in use.
 
 Plausible states
@@ -435,7 +436,7 @@ class ParticleEstimator:
         move_kernel: float = 0.5,
         tracking_field: LikelihoodField | None = None,
         tracking_after: int = 20,
-        tracking_velocity_std_mps: float = 0.03,
+        tracking_velocity_std_mps: float = 0.05,
     ) -> None:
         if int(n_particles) != n_particles or n_particles < 2:
             raise ValueError(f"n_particles must be an integer ≥ 2, got {n_particles!r}")
