@@ -150,8 +150,9 @@ velocity spread that grows again. Without the velocity condition the mid-pool fi
 (end walls 6–18 m off) switched at 10 s with σ_v 0.06–0.15 m/s and drifted up to 1.6 m along the
 pool before an injection caught it (10 seeds: steady RMSE 0.174 m, 0.115 m with ``field``
 alone; with the condition at 0.05 / 0.04 / 0.03 m/s: 0.114 / 0.112 / 0.111 m; the static run's
-NEES 2.33 / 2.20 / 2.13, so 0.03 kept a still cloud on ``field`` too often). The recovery statistic is always taken on ``field``, so the
-decision to inject does not change with the field in use.
+NEES 2.33 / 2.20 / 2.13, so 0.03 kept a still cloud on ``field`` too often). The recovery
+statistic is always taken on ``field``, so the decision to inject does not change with the field
+in use.
 
 Plausible states
 ----------------
