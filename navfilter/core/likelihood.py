@@ -99,26 +99,26 @@ def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np
     """
     p = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
     s = np.asarray(segments_m, dtype=np.float64).reshape(-1, 2, 2)
-    a = s[:, 0]
-    e = s[:, 1] - a
-    ee = np.einsum("kj,kj->k", e, e)
-    w = p[:, None, :] - a[None, :, :]  # (P, K, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tau = np.where(ee > 0, np.einsum("pkj,kj->pk", w, e) / ee, 0.0)
-    tau = np.clip(tau, 0.0, 1.0)
-    r = w - tau[..., None] * e[None, :, :]
-    return np.asarray(np.hypot(r[..., 0], r[..., 1]))
+    d = [_distance_from_start_m(p[:, 0] - a[0], p[:, 1] - a[1], b - a) for a, b in s]
+    return np.stack(d, axis=1) if d else np.zeros((len(p), 0))
 
 
 def _grid_segment_distance_m(xs_m: NDArray[np.float64], ys_m: NDArray[np.float64],
                              segment_m: NDArray[np.float64]) -> NDArray[np.float64]:
     """:func:`segment_distance_m` from the nodes ``(xs[i], ys[j])`` of a grid to one segment, as
-    an ``(nx, ny)`` array: the same formula on broadcast rows and columns, without the
-    ``(P, K, 2)`` temporaries (a 1.5 cm grid of the 25 × 7 m pool: 1.08 s → 0.15 s, side by side)."""
-    a, e = segment_m[0], segment_m[1] - segment_m[0]
-    wx, wy = (xs_m - a[0])[:, None], (ys_m - a[1])[None, :]
+    an ``(nx, ny)`` array, on broadcast rows and columns (a 1.5 cm grid of the 25 × 7 m pool:
+    1.08 s → 0.15 s against the nodes as a point list, side by side)."""
+    a = segment_m[0]
+    return _distance_from_start_m((xs_m - a[0])[:, None], (ys_m - a[1])[None, :],
+                                  segment_m[1] - a)
+
+
+def _distance_from_start_m(wx: NDArray[np.float64], wy: NDArray[np.float64],
+                           e: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``|w − τ e|``, ``τ = clip(w·e / |e|², 0, 1)``, for offsets ``w = (wx, wy)`` (broadcastable)
+    of points from a segment's start and its extent ``e`` (zero length: the start point)."""
     ee = float(e @ e)
-    tau = np.clip((wx * e[0] + wy * e[1]) / ee, 0.0, 1.0) if ee > 0 else np.zeros((1, 1))
+    tau = np.clip((wx * e[0] + wy * e[1]) / ee, 0.0, 1.0) if ee > 0 else 0.0
     return np.asarray(np.hypot(wx - tau * e[0], wy - tau * e[1]))
 
 
