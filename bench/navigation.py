@@ -354,9 +354,11 @@ def pf_update_ms(n_particles: int, n_points: int = 60, repeats: int = 20,
     x[[State.X, State.Y]] = [12.0, 3.5]
     P = np.diag([0.05, 0.05, 0.01, 0.02, 0.02, 0.01, 0.01, 0.01, 0.05]) ** 2
     # The particle filter (and its likelihood field) as the pipeline builds it.
+    # Tracking from the first update (a converged cloud), or no tracking field at all.
+    cfg = PipelineConfig.for_particle_filter(pool, **({} if tracking else {"pf_tracking_sigma_m": 0.0}))
     pf = NavigationPipeline.with_particle_filter(
-        PipelineConfig.for_particle_filter(pool), n_particles, np.random.default_rng(1),
-        motion_noise(), range_m=15.0, tracking_after=0 if tracking else repeats + 1).estimator
+        cfg, n_particles, np.random.default_rng(1), motion_noise(), range_m=15.0,
+        tracking_after=0).estimator
     assert isinstance(pf, ParticleEstimator)
     pf.init_from(Belief(0, x, P))
     b = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
