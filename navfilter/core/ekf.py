@@ -34,18 +34,21 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
-from navfilter.core.gating import nis as nis_of
+from navfilter.core.kernels import ekf_accept, ekf_update
 from navfilter.core.measurement import Measurement, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
-from navfilter.core.state import ANGULAR_STATES, DIM, Belief, is_symmetric_pd
+from navfilter.core.state import ANGULAR_STATES, DIM, Belief
 
 __all__ = ["EkfEstimator"]
 
-_ANG = [int(i) for i in ANGULAR_STATES]
-_EYE_FLAT = np.eye(DIM).ravel()
-_potrf = lapack.dpotrf
+_ANG = np.array([int(i) for i in ANGULAR_STATES], dtype=np.int64)
+_NO_WRAP = np.zeros(0, dtype=np.int64)
+_REJECTED = {  # ekf_update's status: counter, reason (the reason filled in where it has values)
+    1: ("rejected_nonfinite", ""), 2: ("rejected_nonfinite", ""),
+    3: ("rejected_numerical", "innovation covariance S is not SPD"), 4: ("rejected_gate", ""),
+    5: ("rejected_numerical", "update gave a non-finite state or a covariance that is not SPD"),
+}
 
 
 def _min_eig(Q: NDArray[np.float64]) -> float:
@@ -75,50 +78,6 @@ class _NonlinearEKF(ExtendedKalmanFilter):
         # f(x⁻) was computed with F (EkfEstimator.predict): they share their trigonometry.
         assert self.x_next is not None
         self.x, self.x_next = self.x_next, None
-
-
-def _small_spd(A: NDArray[np.float64]) -> bool:
-    """Finite, symmetric, positive definite; closed form for 1×1 and 2×2 (the hot path)."""
-    k = A.shape[0]
-    if k == 1:
-        return bool(A[0, 0] > 0)  # NaN fails the comparison
-    if k == 2:
-        a, b, c, d = float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])
-        return (a > 0 and d > 0 and abs(b - c) <= 1e-9 * (a + d) and a * d - b * c > 0
-                and math.isfinite(a + b + c + d))
-    return is_symmetric_pd(A)
-
-
-def _small_nis(y: NDArray[np.float64], S: NDArray[np.float64]) -> float:
-    """``yᵀ S⁻¹ y`` for symmetric ``S``; NaN when ``S`` is not SPD."""
-    if not _small_spd(S):
-        return math.nan
-    k = S.shape[0]
-    if k == 1:
-        return float(y[0] * y[0] / S[0, 0])
-    if k == 2:
-        a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-        y0, y1 = float(y[0]), float(y[1])
-        return (d * y0 * y0 - 2.0 * b * y0 * y1 + a * y1 * y1) / (a * d - b * b)
-    return nis_of(y, S)
-
-
-def _spd_inverse(S: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``S⁻¹`` of a symmetric positive definite ``S``; closed form for 1×1 and 2×2."""
-    k = S.shape[0]
-    if k == 1:
-        return 1.0 / S
-    if k == 2:
-        a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-        det = a * d - b * b
-        return np.array([[d / det, -b / det], [-b / det, a / det]])
-    inv: NDArray[np.float64] = np.linalg.inv(S).astype(np.float64, copy=False)
-    return inv
-
-
-def _wrap_angles(x: NDArray[np.float64]) -> None:
-    for i in _ANG:  # to (−π, π], as sonar.geometry.wrap_angle; floats beat fancy indexing here
-        x[i] = math.pi - (math.pi - float(x[i])) % (2.0 * math.pi)
 
 
 class EkfEstimator:
@@ -175,7 +134,7 @@ class EkfEstimator:
     def belief(self) -> Belief:
         """The current belief (validated, immutable)."""
         if self._belief is None:
-            # _accept_step checked the arrays (finite, wrapped, P exactly symmetric and SPD) and
+            # ekf_accept checked the arrays (finite, wrapped, P exactly symmetric and SPD) and
             # froze them; nothing writes into them afterwards, so the belief may share them.
             self._belief = Belief._trusted(self._t_ns, self._kf.x, self._kf.P, copy=False)
         return self._belief
@@ -218,7 +177,7 @@ class EkfEstimator:
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
         if dt != self._q_dt or u.unmeasured_s != self._q_gap or self.motion.Q_DEPENDS_ON_STATE:
             self._q, self._q_dt, self._q_gap = self.motion.Q(x0, u, dt), dt, u.unmeasured_s
-            # λ_min(Q) decides whether the predict needs a Cholesky test (_accept_step). For a Q
+            # λ_min(Q) decides whether the predict needs a Cholesky test (ekf_accept). For a Q
             # monotone in Δt the value at the shortest step seen bounds every longer step: the
             # IMU's jittered Δt then costs one eigen-decomposition per new shortest step.
             if (getattr(self.motion, "Q_MONOTONE_IN_DT", False)
@@ -231,10 +190,13 @@ class EkfEstimator:
         kf.Q = self._q
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
-            ok = self._accept_step(x0, P0, q_min_eig=self._q_min_eig, wrapped=True)
+        # f wraps the angles (_NO_WRAP); a non-finite or non-SPD result is undone.
+        ok, x, P = ekf_accept(kf.x, kf.P, _NO_WRAP, self._q_min_eig)
         if not ok:
+            kf.x, kf.P = x0, P0
             self._counters["numerical"] += 1
             return self.belief
+        self._install(x, P)
         self._t_ns = t_ns
         self._counters["predicts"] += 1
         return self.belief
@@ -251,89 +213,40 @@ class EkfEstimator:
         model = m.model
         k = model.dim
         z, R = m.z, m.R
-        bad = ""
         if z.shape != (k,) or R.shape != (k, k):
-            bad = f"shape: z {z.shape}, R {R.shape}, model needs ({k},)"
-        elif not math.isfinite(sum(z.tolist()) + sum(R.ravel().tolist())):  # NaN and inf alike
-            bad = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
-        elif not _small_spd(R):
-            bad = f"R is not symmetric positive definite: {R.tolist()}"
-        if bad:
-            return self._reject(m, "rejected_nonfinite", bad, np.full(k, np.nan),
-                                np.full((k, k), np.nan), math.nan)
+            return self._reject(m, "rejected_nonfinite",
+                                f"shape: z {z.shape}, R {R.shape}, model needs ({k},)",
+                                np.full(k, np.nan), np.full((k, k), np.nan), math.nan)
         kf = self._kf
-        x0, P0 = kf.x, kf.P
-        H = model.jacobian(x0)
-        z_hat = model.h(x0)
-        y = model.residual(z, z_hat)
-        PHt = P0 @ H.T
-        S = H @ PHt + R
-        if k > 1:
-            S = 0.5 * (S + S.T)
-        nis = _small_nis(y, S)
-        if not math.isfinite(nis):
-            return self._reject(m, "rejected_numerical", "innovation covariance S is not SPD",
-                                y, S, nis)
-        if nis > m.gate_chi2:
-            return self._reject(m, "rejected_gate",
-                                f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}", y, S, nis)
-        # filterpy's update, written out on what the gate has already computed (PHᵀ, S, y):
-        # filterpy's own recomputes them, inverts S with scipy.linalg.inv and deep-copies z,
-        # twice the time of the whole update here (module docstring).
-        with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
-            K = PHt @ _spd_inverse(S)
-            kf.x = x0 + K @ y
-            # Joseph, (I − KH) P (I − KH)ᵀ + K R Kᵀ, multiplied out on the thin factors:
-            # A = (I − KH) P = P − K (PHᵀ)ᵀ, A (I − KH)ᵀ = A − (A Hᵀ) Kᵀ (P symmetric).
-            A = P0 - K @ PHt.T
-            kf.P = A - (A @ H.T) @ K.T + K @ R @ K.T
-            ok = self._accept_step(x0, P0, check_pd=True)
-        if not ok:
-            return self._reject(m, "rejected_numerical",
-                                "update gave a non-finite state or a covariance that is not SPD",
-                                y, S, nis)
+        x0 = kf.x
+        y = model.residual(z, model.h(x0))
+        # The gate, filterpy's update and the guards in one compiled call (module docstring).
+        status, nis, S, x, P = ekf_update(x0, kf.P, np.ascontiguousarray(model.jacobian(x0)), y,
+                                          np.ascontiguousarray(R, dtype=np.float64),
+                                          float(m.gate_chi2), _ANG)
+        if status:
+            counter, reason = _REJECTED[status]
+            if status == 1:
+                reason = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
+                y = np.full(k, np.nan)
+            elif status == 2:
+                reason = f"R is not symmetric positive definite: {R.tolist()}"
+            elif status == 4:
+                reason = f"NIS {nis:.2f} > gate {m.gate_chi2:.2f}"
+            return self._reject(m, counter, reason, y, S, nis)
+        self._install(x, P)
         self._counters["accepted"] += 1
         return UpdateReport(m.t_ns, m.landmark_id, True, "", y, S, nis)
 
     # Guards ------------------------------------------------------------------------------
 
-    def _accept_step(self, x0: NDArray[np.float64], P0: NDArray[np.float64],
-                     q_min_eig: float = 0.0, check_pd: bool = False, wrapped: bool = False) -> bool:
-        """Symmetrise P and wrap the angles of the filter's new state (unless ``wrapped``: the
-        motion model's ``f`` wraps them); undo it when unusable.
-
-        ``q_min_eig``: smallest eigenvalue of the ``Q`` just added (predict). ``F P Fᵀ`` of a
-        positive definite ``P`` is positive semi-definite up to rounding of order
-        ``n·ε·tr(P)``; a ``Q`` whose smallest eigenvalue exceeds that by far makes the sum
-        positive definite, and the Cholesky test is skipped (a predict at the IMU rate). Then a
-        finite trace is enough for a finite ``P`` (``|P_ij| ≤ √(P_ii P_jj)``); otherwise
-        LAPACK's Cholesky decides, and it fails on NaN and inf too.
-        """
-        kf = self._kf
-        x = kf.x
-        if x.shape != (DIM,) or x.dtype != np.float64 or not x.flags.writeable:
-            x = np.array(x, dtype=np.float64).reshape(DIM)
-        P = kf.P
-        P = 0.5 * (P + P.T)
-        if not wrapped:
-            _wrap_angles(x)
-        # Two dot products catch NaN and inf anywhere (an overflow is rejected too, which is
-        # right: such a P is unusable); P is exactly symmetric here, so PD is the Cholesky
-        # (LAPACK's dpotrf directly: numpy's wrapper costs 4x more on a 9x9).
-        tr = float(P.ravel().dot(_EYE_FLAT))  # the trace, and NaN if any P_ij is NaN or inf
-        ok = math.isfinite(float(x.dot(x)) + tr)
-        if ok and (check_pd or not q_min_eig > 1e-9 * tr):
-            ok = _potrf(P, lower=1, clean=0)[1] == 0
-        if not ok:
-            kf.x, kf.P = x0, P0
-            return False
-        # The belief shares these arrays (read-only): filterpy never writes into kf.x or kf.P,
-        # it replaces them, so no copy is needed when the belief is read.
+    def _install(self, x: NDArray[np.float64], P: NDArray[np.float64]) -> None:
+        """Make the checked ``x``, ``P`` the filter's state. The belief shares these arrays
+        (read-only): filterpy never writes into kf.x or kf.P, it replaces them."""
         x.setflags(write=False)
         P.setflags(write=False)
-        kf.x, kf.P = x, P
+        self._kf.x, self._kf.P = x, P
         self._belief = None
-        return True
 
     def _reject(self, m: Measurement, counter: str, reason: str, y: NDArray[np.float64],
                 S: NDArray[np.float64], nis: float) -> UpdateReport:

@@ -71,15 +71,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from navfilter.core.kernels import field_log_density_sum
 from sonar.poolmap import PoolMap
 
 Interpolation = Literal["bilinear", "nearest"]
-
-_CHUNK_ELEMENTS = 1 << 15
-"""Particles × points per chunk: the (n, M, 4) float32 patch gather stays in cache (0.5 MB),
-and the transform's matrix product (2n × 3 × M ≈ 2·10⁵) stays under OpenBLAS's multithreading
-threshold (m·n·k < 262 144): on a shared 2-core machine its spinning worker threads made the
-lookup up to 8× slower (measured 24 ms against 3 ms for 2 000 particles × 200 points)."""
 
 
 def segment_distance_m(points_m: ArrayLike, segments_m: ArrayLike) -> NDArray[np.float64]:
@@ -360,62 +355,21 @@ class LikelihoodField:
 
         Notes
         -----
-        The grid coordinates of all points for all particles come from one matrix product,
-        ``[g_x; g_y] = [[c, −s, x − x0], [s, c, y − y0]] / h · [p_x; p_y; 1]``, in float32 (3 µm
-        at 1000 cells); coordinates are clipped to the grid, whose two outer rings of nodes hold
-        exactly the floor, so a point off the grid reads the floor without a mask. Each cell's
-        bilinear patch ``v = a + b f_y + c f_x + d f_x f_y`` is stored as four float32 and fetched
-        with one gather.
+        One compiled pass (:func:`navfilter.core.kernels.field_log_density_sum`): each point in
+        grid coordinates ``(R(ψ) p + t − origin) / h``, clipped to the grid, whose two outer
+        rings of nodes hold exactly the floor, so a point off the grid reads the floor without
+        a mask; each cell's bilinear patch ``v = a + b f_y + c f_x + d f_x f_y`` is stored as
+        four float32.
         """
         pts = self.select_points(points_body_m)
         x = np.asarray(particles_xyyaw, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] < 3:
             raise ValueError(f"particles must have shape (N, ≥3), got {x.shape}")
-        n = len(x)
-        out = np.zeros(n)
-        if len(pts) == 0 or n == 0:
-            return out
-        finite = np.all(np.isfinite(x[:, :3]), axis=1)
-        pose = np.where(finite[:, None], x[:, :3], 0.0)
-        inv_h = 1.0 / self.resolution_m
-        shift = 0.5 if self.interpolation == "nearest" else 0.0
-        c = np.cos(pose[:, 2]) * inv_h
-        s = np.sin(pose[:, 2]) * inv_h
-        # Far-off (finite) poses and points are clipped to ±1e6 cells / ±1e5 m: still far off the
-        # grid (they read the floor), but without overflowing float32.
-        ox = np.clip((pose[:, 0] - self.origin_m[0]) * inv_h + shift, -1e6, 1e6)
-        oy = np.clip((pose[:, 1] - self.origin_m[1]) * inv_h + shift, -1e6, 1e6)
-        b = np.concatenate([np.clip(pts.T, -1e5, 1e5), np.ones((1, len(pts)))]).astype(np.float32)
-        rows = max(1, _CHUNK_ELEMENTS // len(pts))
-        for lo in range(0, n, rows):
-            hi = min(n, lo + rows)
-            a = np.concatenate([
-                np.stack([c[lo:hi], -s[lo:hi], ox[lo:hi]], 1),
-                np.stack([s[lo:hi], c[lo:hi], oy[lo:hi]], 1),
-            ]).astype(np.float32)  # (2n, 3)
-            out[lo:hi] = self._sum_lookup(a @ b, hi - lo)
-        out /= self.tempering_k
-        out[~finite] = -np.inf
-        return out
-
-    def _sum_lookup(self, g: NDArray[np.float32], n: int) -> NDArray[np.float64]:
-        """Σ over points of the grid log-density at grid coordinates ``g = [g_x; g_y]`` (2n, M)."""
+        if len(pts) == 0 or len(x) == 0:
+            return np.zeros(len(x))
         nx, ny = self.shape
-        gx, gy = g[:n], g[n:]
-        np.clip(gx, 0.0, nx - 1.001, out=gx)
-        np.clip(gy, 0.0, ny - 1.001, out=gy)
-        fl = np.floor(g)
-        ij = fl.astype(np.int32)
-        if self.interpolation == "nearest":
-            return np.asarray(self._flat[ij[:n] * ny + ij[n:]].sum(axis=1), dtype=np.float64)
-        g -= fl
-        k = ij[:n] * (ny - 1)
-        k += ij[n:]
-        q = np.take(self._patches, k, axis=0)  # (n, M, 4): a, b, c, d of each point's cell
-        # float32 sums over M ≤ a few hundred points: ~1e-5 relative, far below the model's error.
-        total = q[..., 0].sum(axis=1)
-        total += np.einsum("nm,nm->n", q[..., 1], gy)
-        total += np.einsum("nm,nm->n", q[..., 2], gx)
-        gx *= gy
-        total += np.einsum("nm,nm->n", q[..., 3], gx)
-        return total.astype(np.float64)
+        out = field_log_density_sum(np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(pts),
+                                    self._patches, self._flat, float(self.origin_m[0]),
+                                    float(self.origin_m[1]), 1.0 / self.resolution_m, nx, ny,
+                                    self.interpolation == "nearest")
+        return out / self.tempering_k

@@ -49,8 +49,8 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from navfilter.core.kernels import motion_step, propagate_cloud
 from navfilter.core.state import DIM, State
-from sonar.geometry import wrap_angle
 
 __all__ = [
     "STANDARD_GRAVITY_MPS2",
@@ -67,13 +67,7 @@ STANDARD_GRAVITY_MPS2 = 9.80665
 _X, _Y, _YAW, _VX, _VY = State.X, State.Y, State.YAW, State.VX, State.VY
 _HDG, _BAX, _BAY, _Z = State.HDG_OFF, State.BAX, State.BAY, State.Z
 
-_EYE = np.eye(DIM)
-_F_IDX = tuple(np.array(ix, dtype=np.intp) for ix in zip(
-    (_X, _VX), (_Y, _VY), (_VX, _VX), (_VY, _VY),
-    (_X, _YAW), (_Y, _YAW), (_VX, _YAW), (_VY, _YAW),
-    (_X, _BAX), (_X, _BAY), (_Y, _BAX), (_Y, _BAY),
-    (_VX, _BAX), (_VX, _BAY), (_VY, _BAX), (_VY, _BAY), strict=True))
-"""Row and column indices of F's non-identity entries (see ``F``)."""
+_NO_NOISE = np.zeros((0, 0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,67 +206,33 @@ class ImuDrivenPlanar:
         Returns a new array of the same shape, angles wrapped to (−π, π].
         """
         x = np.asarray(x, dtype=np.float64)
-        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
-        r = u.yaw_rate_rad_s
         if x.ndim == 1:
-            return self._one(x, u, dt_s, decay, phi1, phi2, jacobian=False)[0]
-        psi_m = x[..., _YAW] + 0.5 * r * dt_s
-        c, s = np.cos(psi_m), np.sin(psi_m)
-        ab = u.accel_body_mps2
-        ex = ab[0] - x[..., _BAX]
-        ey = ab[1] - x[..., _BAY]
-        amx = c * ex - s * ey
-        amy = s * ex + c * ey
-        out = x.copy()
-        out[..., _X] = x[..., _X] + phi1 * x[..., _VX] + phi2 * amx
-        out[..., _Y] = x[..., _Y] + phi1 * x[..., _VY] + phi2 * amy
-        out[..., _VX] = decay * x[..., _VX] + phi1 * amx
-        out[..., _VY] = decay * x[..., _VY] + phi1 * amy
-        out[..., _YAW] = wrap_angle(x[..., _YAW] + r * dt_s)
-        out[..., _HDG] = wrap_angle(x[..., _HDG])
-        out[..., _Z] = x[..., _Z] + u.vz_mps * dt_s
-        return out
+            return self.f_and_F(x, u, dt_s)[0]
+        return self.f_sampled(x.reshape(-1, DIM), u, dt_s)[0].reshape(x.shape)
 
-    @staticmethod
-    def _one(x: NDArray[np.float64], u: MotionInput, dt_s: float, decay: float, phi1: float,
-             phi2: float, jacobian: bool) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        """``f`` and (if asked) ``F`` of one state, on Python floats: they share ψ_m and a_m."""
-        px, py, yaw, vx, vy, hdg, bax, bay, z = np.asarray(x, dtype=np.float64).tolist()
-        r = u.yaw_rate_rad_s
-        psi_m = yaw + 0.5 * r * dt_s
-        c, s = math.cos(psi_m), math.sin(psi_m)
-        ab0, ab1 = u.accel_body_mps2.tolist()
-        ex, ey = ab0 - bax, ab1 - bay
-        amx, amy = c * ex - s * ey, s * ex + c * ey
-        pi, tau = math.pi, 2.0 * math.pi
-        x_new = np.array([
-            px + phi1 * vx + phi2 * amx,
-            py + phi1 * vy + phi2 * amy,
-            pi - (pi - (yaw + r * dt_s)) % tau,
-            decay * vx + phi1 * amx,
-            decay * vy + phi1 * amy,
-            pi - (pi - hdg) % tau,
-            bax,
-            bay,
-            z + u.vz_mps * dt_s,
-        ])
-        if not jacobian:
-            return x_new, None
-        F = _EYE.copy()
-        # One fancy assignment into the identity, in the order of _F_IDX: φ₁ I and e^{−cΔt} I on
-        # the velocity; J a_m = (−a_my, a_mx) on the yaw column; −φ R(ψ_m) on the bias columns.
-        F[_F_IDX] = (phi1, phi1, decay, decay,
-                     -phi2 * amy, phi2 * amx, -phi1 * amy, phi1 * amx,
-                     -phi2 * c, phi2 * s, -phi2 * s, -phi2 * c,
-                     -phi1 * c, phi1 * s, -phi1 * s, -phi1 * c)
-        return x_new, F
+    def f_sampled(self, x: NDArray[np.float64], u: MotionInput, dt_s: float,
+                  z: NDArray[np.float64] | None = None, L: NDArray[np.float64] | None = None
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Particles ``(N, DIM)``: ``wrap(f(x) + z Lᵀ)`` in one compiled pass
+        (:func:`navfilter.core.kernels.propagate_cloud`, which also returns the cloud's maxima).
+
+        ``z`` (N, k) standard normals and ``L`` (DIM, k) a square root of the process noise, or
+        neither (no noise).
+        """
+        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
+        if z is None or L is None:
+            z, L = _NO_NOISE, _NO_NOISE
+        return propagate_cloud(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(z),
+                               np.ascontiguousarray(L), u.accel_body_mps2, u.yaw_rate_rad_s,
+                               u.vz_mps, float(dt_s), decay, phi1, phi2)
 
     def f_and_F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(f(x), ∂f/∂x)`` of one state ``(DIM,)`` in one pass (the EKF's predict)."""
-        x_new, F = self._one(x, u, dt_s, *_phis(self.noise.damping_per_s, dt_s), jacobian=True)
-        assert F is not None
-        return x_new, F
+        """``(f(x), ∂f/∂x)`` of one state ``(DIM,)`` in one compiled pass (the EKF's predict;
+        :func:`navfilter.core.kernels.motion_step`)."""
+        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
+        return motion_step(np.ascontiguousarray(x, dtype=np.float64), u.accel_body_mps2,
+                           u.yaw_rate_rad_s, u.vz_mps, float(dt_s), decay, phi1, phi2)
 
     def F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
         """Analytic Jacobian ``∂f/∂x`` at ``x`` (``(DIM,)``), shape ``(DIM, DIM)``."""

@@ -199,6 +199,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from navfilter.core.kernels import mean_pose, perturb, weighted_mean_cov
 from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import DepthGauge, Measurement, MeasurementModel, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
@@ -208,8 +209,10 @@ from sonar.poolmap import PoolMap
 
 __all__ = ["ParticleEstimator", "ParticleSnapshot", "systematic_indices", "systematic_resample"]
 
+_PLANAR = np.zeros(2, dtype=bool)  # (x, y): no angle
 _ANG = np.zeros(DIM, dtype=bool)
 _ANG[list(ANGULAR_STATES)] = True
+_ANG_IDX = np.flatnonzero(_ANG).astype(np.int64)
 _COUNTERS = (
     "predicts", "updates", "accepted", "rejected_gate", "rejected_nonfinite",
     "rejected_numerical", "time_backwards", "zero_dt", "bad_input", "numerical", "resets",
@@ -301,31 +304,6 @@ def _ess_of(log_weights: NDArray[np.float64]) -> float:
     w = np.exp(log_weights - m)
     s = float(np.sum(w))
     return s * s / float(np.einsum("i,i->", w, w))  # einsum: ddot threads above 10⁴
-
-
-def _circular_mean(a: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Weighted circular mean of angles ``a`` (N, k) over axis 0."""
-    return np.asarray(np.arctan2(_wsum(w, np.sin(a)), _wsum(w, np.cos(a))))
-
-
-def _weighted_mean_cov(
-    x: NDArray[np.float64], w: NDArray[np.float64], angular: NDArray[np.bool_]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """``(mean, cov, residuals)``: weighted mean (circular on ``angular`` columns) and the
-    weighted covariance of the (wrapped) residuals about it."""
-    mean = _wsum(w, x)
-    if np.any(angular):
-        mean[angular] = _circular_mean(x[:, angular], w)
-    e = x - mean
-    if np.any(angular):
-        e[:, angular] = wrap_angle(e[:, angular])
-    ew = e * w[:, None]
-    k = e.shape[1]
-    rows = max(1, _GEMM_ELEMENTS // max(1, k * k))
-    cov = np.zeros((k, k))
-    for i in range(0, len(e), rows):  # row blocks: single-threaded products
-        cov += ew[i:i + rows].T @ e[i:i + rows]
-    return mean, 0.5 * (cov + cov.T), e
 
 
 def _sqrt_psd(Q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -613,11 +591,7 @@ class ParticleEstimator:
     def mean_pose(self) -> NDArray[np.float64]:
         """Weighted mean ``(x, y, yaw)`` (circular yaw) without the covariance (for de-skewing)."""
         self._require()
-        w = np.exp(self._logw)
-        xy = _wsum(w, self._x[:, :2])
-        yaw = math.atan2(float(_wsum(w, np.sin(self._x[:, State.YAW]))),
-                         float(_wsum(w, np.cos(self._x[:, State.YAW]))))
-        return np.array([xy[0], xy[1], yaw])
+        return mean_pose(self._x, np.exp(self._logw))
 
     @property
     def belief(self) -> Belief:
@@ -625,7 +599,7 @@ class ParticleEstimator:
         self._require()
         if self._belief is None:
             w = np.exp(self._logw)
-            mean, cov, _ = _weighted_mean_cov(self._x, w, _ANG)
+            mean, cov = weighted_mean_cov(self._x, w, _ANG)
             mean[State.Z] = self._x[0, State.Z]
             cov[State.Z, :] = cov[:, State.Z] = 0.0
             cov[State.Z, State.Z] = self._depth_var
@@ -818,21 +792,19 @@ class ParticleEstimator:
             Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
             L = _planar_sqrt(Q)
         else:
-            # Q of Δt and the input's gap only: made (with its square root, an eigen-
-            # decomposition) once per distinct step, as the EKF reuses its Q.
+            # Q of Δt and the input's gap only: made (with its square root) once per distinct
+            # step, as the EKF reuses its Q.
             key = (motion, dt, u.unmeasured_s)
             if key != self._q_key:
                 Q = motion.Q(self._x[0], u, dt)
                 self._q_key, self._q_cached = key, (Q, _planar_sqrt(Q))
             Q, L = self._q_cached
-        x = motion.f(self._x, u, dt)
-        if np.any(Q):
-            x += _matmul_rows(self.rng.standard_normal(x.shape), L.T)
-        x = wrap_state(x)
-        if not self._keep_finite(x):
+        z = self.rng.standard_normal((len(self._x), L.shape[1])) if L.size else None
+        x, m = motion.f_sampled(self._x, u, dt, z, L)
+        if not self._keep_finite(x, float(m[0])):
             self._counters["numerical"] += 1
             return False
-        self._bound_particles()
+        self._bound_particles(m[1:] if m[0] <= _ABSURD else None)
         self._depth_var += float(Q[State.Z, State.Z])
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
@@ -844,7 +816,7 @@ class ParticleEstimator:
         self._changed()
         return True
 
-    def _bound_particles(self) -> None:
+    def _bound_particles(self, max_abs: NDArray[np.float64] | None = None) -> None:
         """Enforce the plausible state space: a particle faster than ``max_particle_speed_mps``
         or with an accelerometer bias beyond ``max_accel_bias_mps2`` is replaced by a copy of a
         plausible one drawn by weight (counted in ``implausible_particles``), or, when none is
@@ -852,10 +824,12 @@ class ParticleEstimator:
         off at the bias's acceleration (measured: a still vehicle's cloud at 250 m/s and 670 m
         outside the pool after 60 s), and injected particles inherited its velocities."""
         x = self._x
-        # Cheap whole-cloud test first: hypot(vx, vy) ≤ |vx| + |vy| (hypot is within an ulp of
-        # exact, hence the margin), so the usual cloud, far inside both bounds, skips the per-row
-        # test (a NaN fails the whole-cloud test and is left to it, as before).
-        vx, vy, bx, by = np.abs(x[:, [State.VX, State.VY, State.BAX, State.BAY]]).max(axis=0)
+        # Cheap whole-cloud test first (``max_abs``: the cloud's max |vx|, |vy|, |b_ax|, |b_ay|
+        # if known): hypot(vx, vy) ≤ |vx| + |vy| (hypot is within an ulp of exact, hence the
+        # margin), so the usual cloud, far inside both bounds, skips the per-row test.
+        if max_abs is None:
+            max_abs = np.abs(x[:, [State.VX, State.VY, State.BAX, State.BAY]]).max(axis=0)
+        vx, vy, bx, by = max_abs
         if (float(vx + vy) <= 0.999 * self.max_particle_speed_mps
                 and max(bx, by) <= self.max_accel_bias_mps2):
             return
@@ -874,12 +848,11 @@ class ParticleEstimator:
         b = self.max_accel_bias_mps2
         x[:, [State.BAX, State.BAY]] = np.clip(x[:, [State.BAX, State.BAY]], -b, b)
 
-    def _keep_finite(self, x: NDArray[np.float64]) -> bool:
+    def _keep_finite(self, x: NDArray[np.float64], max_abs: float) -> bool:
         """Install ``x`` as the cloud, replacing unusable rows (non-finite or absurd) by copies of
-        usable ones drawn by weight (counted); false (cloud untouched) when no row is usable."""
-        # Whole-array bounds first (NaN fails them too): a tenth of the per-row test's cost, and
-        # the usual cloud passes them.
-        if float(x.max()) <= _ABSURD and float(x.min()) >= -_ABSURD:
+        usable ones drawn by weight (counted); false (cloud untouched) when no row is usable.
+        ``max_abs``: ``max |x_ij|`` (NaN when any is NaN), which the usual cloud passes."""
+        if max_abs <= _ABSURD:
             self._x = x
             return True
         good = _usable(x)
@@ -935,7 +908,7 @@ class ParticleEstimator:
             w = np.exp(self._logw)
             zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
             ang = np.asarray(model.angular, dtype=bool)
-            z_bar, C, _ = _weighted_mean_cov(zp, w, ang)
+            z_bar, C = weighted_mean_cov(np.ascontiguousarray(zp), w, ang)
             y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
             S = C + R
         S = 0.5 * (S + S.T)
@@ -1195,7 +1168,7 @@ class ParticleEstimator:
         target = n
         if n > self.n_particles:
             w = np.exp(self._logw)
-            _, cov, _ = _weighted_mean_cov(self._x[:, :2], w, np.zeros(2, dtype=bool))
+            _, cov = weighted_mean_cov(np.ascontiguousarray(self._x[:, :2]), w, _PLANAR)
             if math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0)) < self.shrink_std_m:
                 target = self.n_particles
         if target == n and self.ess >= self.resample_threshold * n:
@@ -1217,9 +1190,9 @@ class ParticleEstimator:
         posterior as roughening does."""
         idx = systematic_resample(np.exp(self._logw), n, self.rng)
         x = self._x[idx]
-        _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
+        _, cov = weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
         L = _sqrt_psd(self._kernel(cov, self.move_kernel) + np.diag(self.jitter_floor**2))
-        prop = wrap_state(x + _matmul_rows(self.rng.standard_normal(x.shape), L.T))
+        prop = perturb(x, self.rng.standard_normal(x.shape), L, _ANG_IDX)
         mean, icov = prior
 
         def log_prior(z: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -1253,7 +1226,7 @@ class ParticleEstimator:
         h = self.roughening if h is None else h
         idx = systematic_resample(np.exp(self._logw), n, self.rng)
         x = self._x[idx]
-        _, cov, _ = _weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
+        _, cov = weighted_mean_cov(x, np.full(n, 1.0 / n), _ANG)
         kernel = self._kernel(cov, h)
         if stage:
             # Between progressive stages: pose and heading offset in one block, velocity, biases
@@ -1262,8 +1235,7 @@ class ParticleEstimator:
             kernel *= _KERNEL_BLOCKS
         # One draw from N(0, kernel + diag(f²)): the kernel and the floor together.
         L = _sqrt_psd(kernel + np.diag(self.jitter_floor**2))
-        x += _matmul_rows(self.rng.standard_normal(x.shape), L.T)
-        self._x = wrap_state(x)
+        self._x = perturb(x, self.rng.standard_normal(x.shape), L, _ANG_IDX)
         self._logw = np.full(n, -math.log(n))
         self._counters["resamples"] += 1
         self._changed()
@@ -1281,11 +1253,21 @@ class ParticleEstimator:
 
 
 def _planar_sqrt(Q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Square root of ``Q`` for the particles' process noise: none on Z, whose ``Q_zz`` goes
-    into the depth substate's variance ("Depth")."""
+    """``L`` (DIM, k) with ``L Lᵀ = Q`` for the particles' process noise, one column per state
+    with noise: none on Z, whose ``Q_zz`` goes into the depth substate's variance ("Depth").
+    A Cholesky factor (block-diagonal like ``Q``: a few non-zeros for the propagation's
+    loop, ``kernels.propagate_cloud``), or the eigen square root when that fails."""
     Qp = Q.copy()
     Qp[State.Z, :] = Qp[:, State.Z] = 0.0
-    return _sqrt_psd(Qp)
+    keep = np.flatnonzero(np.diag(Qp) > 0.0)
+    sub = Qp[np.ix_(keep, keep)]
+    try:
+        L_sub = np.linalg.cholesky(0.5 * (sub + sub.T))
+    except np.linalg.LinAlgError:
+        L_sub = _sqrt_psd(sub)
+    L = np.zeros((DIM, len(keep)))
+    L[keep] = L_sub
+    return L
 
 
 def _usable(x: NDArray[np.float64]) -> NDArray[np.bool_]:

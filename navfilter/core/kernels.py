@@ -1,0 +1,393 @@
+"""Compiled loops (numba): the particle filter's per-particle arithmetic and the EKF's small
+matrix algebra.
+
+A NumPy expression over a cloud walks the whole ``(N, DIM)`` array once per operation; the motion
+model alone is about twenty such passes. These kernels make one pass, with the same formulas
+(``navfilter.core.motion``'s docstring). On the EKF's 9 × 9 matrices every NumPy call costs
+about a microsecond of dispatch whatever its size: an update is one compiled call instead of
+about thirty. State order: x, y, ψ, vx, vy, b_ψ, b_ax, b_ay, z. Compiled on first use and cached
+beside this file (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+__all__ = [
+    "ekf_accept", "ekf_update", "field_log_density_sum", "mean_pose", "motion_step", "perturb",
+    "propagate_cloud", "weighted_mean_cov",
+]
+
+
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    """To (−π, π]: ``π − mod(π − a, 2π)`` (Python's float modulo, as ``np.mod``)."""
+    t = math.pi - a
+    if not (0.0 <= t < 2.0 * math.pi):
+        t = t % (2.0 * math.pi)
+    return math.pi - t
+
+
+@njit(cache=True)
+def _step_row(
+    x: NDArray[np.float64], out: NDArray[np.float64], ab0: float, ab1: float, yaw_rate: float,
+    vz: float, dt: float, decay: float, phi1: float, phi2: float,
+) -> tuple[float, float, float, float]:
+    """``out = f(x, u, Δt)`` of one state (the motion model, :func:`propagate_cloud`); returns
+    ``(cos ψ_m, sin ψ_m, a_mx, a_my)`` for the Jacobian."""
+    psi_m = x[2] + 0.5 * yaw_rate * dt
+    c, s = math.cos(psi_m), math.sin(psi_m)
+    ex, ey = ab0 - x[6], ab1 - x[7]
+    amx, amy = c * ex - s * ey, s * ex + c * ey
+    out[0] = x[0] + phi1 * x[3] + phi2 * amx
+    out[1] = x[1] + phi1 * x[4] + phi2 * amy
+    out[2] = _wrap(x[2] + yaw_rate * dt)
+    out[3] = decay * x[3] + phi1 * amx
+    out[4] = decay * x[4] + phi1 * amy
+    out[5] = _wrap(x[5])
+    out[6] = x[6]
+    out[7] = x[7]
+    out[8] = x[8] + vz * dt
+    return c, s, amx, amy
+
+
+@njit(cache=True)
+def motion_step(
+    x: NDArray[np.float64], a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
+    decay: float, phi1: float, phi2: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(f(x), F = ∂f/∂x)`` of one state: ``F`` is the identity plus φ₁ I and e^{−cΔt} I on the
+    velocity, ``J a_m = (−a_my, a_mx)`` on the yaw column (times φ₂ for the position, φ₁ for
+    the velocity) and ``−φ R(ψ_m)`` on the bias columns."""
+    out = np.empty(9)
+    c, s, amx, amy = _step_row(x, out, a_body[0], a_body[1], yaw_rate, vz, dt, decay, phi1, phi2)
+    F = np.eye(9)
+    F[0, 3] = F[1, 4] = phi1
+    F[3, 3] = F[4, 4] = decay
+    F[0, 2], F[1, 2] = -phi2 * amy, phi2 * amx
+    F[3, 2], F[4, 2] = -phi1 * amy, phi1 * amx
+    for row, phi in ((0, phi2), (3, phi1)):
+        F[row, 6], F[row, 7] = -phi * c, phi * s
+        F[row + 1, 6], F[row + 1, 7] = -phi * s, -phi * c
+    return out, F
+
+
+@njit(cache=True)
+def propagate_cloud(
+    x: NDArray[np.float64], z: NDArray[np.float64], L: NDArray[np.float64],
+    a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
+    decay: float, phi1: float, phi2: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``x' = wrap(f(x, u, Δt) + z Lᵀ)`` for every row (``z`` empty: no noise).
+
+    ``f`` is :meth:`ImuDrivenPlanar.f` (``ψ_m = ψ + ½ψ̇Δt``, ``a_m = R(ψ_m)(a_b − b_a)``,
+    ``p' = p + φ₁v + φ₂a_m``, ``v' = e^{−cΔt}v + φ₁a_m``, ``ψ' = ψ + ψ̇Δt``, ``z' = z + v_zΔt``);
+    ``z`` (N, k) are standard normals and ``L`` (DIM, k) the square root of the process noise.
+
+    Returns ``(x', m)`` with ``m = (max|x'_ij|, max|vx|, max|vy|, max|b_ax|, max|b_ay|)`` over
+    the cloud; ``m[0]`` is NaN when any element is NaN.
+    """
+    n, d = x.shape
+    k = z.shape[1] if z.shape[0] == n else 0
+    out = np.empty((n, d))
+    m = np.zeros(5)
+    nan = False
+    ab0, ab1 = a_body[0], a_body[1]
+    # L's non-zero entries: a block-diagonal process noise has a handful (10 of 81 here).
+    rows = np.empty(d * max(k, 1), np.int64)
+    cols = np.empty(d * max(k, 1), np.int64)
+    vals = np.empty(d * max(k, 1))
+    nnz = 0
+    for j in range(d):
+        for q in range(k):
+            if L[j, q] != 0.0:
+                rows[nnz], cols[nnz], vals[nnz] = j, q, L[j, q]
+                nnz += 1
+    for i in range(n):
+        _step_row(x[i], out[i], ab0, ab1, yaw_rate, vz, dt, decay, phi1, phi2)
+        if k:
+            for t in range(nnz):
+                out[i, rows[t]] += vals[t] * z[i, cols[t]]
+            out[i, 2] = _wrap(out[i, 2])
+            out[i, 5] = _wrap(out[i, 5])
+        for j in range(d):
+            v = abs(out[i, j])
+            if v > m[0]:
+                m[0] = v
+            elif not v == v:
+                nan = True
+        for q, j in enumerate((3, 4, 6, 7)):
+            v = abs(out[i, j])
+            if v > m[q + 1]:
+                m[q + 1] = v
+    if nan:
+        m[0] = math.nan
+    return out, m
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def weighted_mean_cov(
+    x: NDArray[np.float64], w: NDArray[np.float64], angular: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted mean ``μ = Σ w_i x_i`` (circular, ``atan2(Σ w sin, Σ w cos)``, on the ``angular``
+    columns) and covariance ``C = Σ w_i e_i e_iᵀ``, ``e_i = x_i ⊖ μ`` (angles wrapped), of rows
+    ``x`` (N, k) with weights ``w`` (N,) summing to 1. ``C`` is exactly symmetric.
+
+    Sums may be reassociated (vectorised): the result differs from the sequential sums by
+    rounding only."""
+    n, k = x.shape
+    mean = np.zeros(k)
+    et = np.empty((k, n))  # e transposed: each column's residuals contiguous for the sums
+    for j in range(k):
+        if angular[j]:
+            s = 0.0
+            c = 0.0
+            for i in range(n):
+                s += w[i] * math.sin(x[i, j])
+                c += w[i] * math.cos(x[i, j])
+            mean[j] = math.atan2(s, c)
+            for i in range(n):
+                et[j, i] = _wrap(x[i, j] - mean[j])
+        else:
+            m = 0.0
+            for i in range(n):
+                m += w[i] * x[i, j]
+            mean[j] = m
+            for i in range(n):
+                et[j, i] = x[i, j] - m
+    cov = np.empty((k, k))
+    we = np.empty(n)
+    for a in range(k):
+        for i in range(n):
+            we[i] = w[i] * et[a, i]
+        for b in range(a, k):
+            acc = 0.0
+            for i in range(n):
+                acc += we[i] * et[b, i]
+            cov[a, b] = acc
+            cov[b, a] = acc
+    return mean, cov
+
+
+@njit(cache=True)
+def field_log_density_sum(
+    pose: NDArray[np.float64], pts: NDArray[np.float64], patches: NDArray[np.float32],
+    flat: NDArray[np.float32], origin_x: float, origin_y: float, inv_h: float, nx: int, ny: int,
+    nearest: bool,
+) -> NDArray[np.float64]:
+    """``Σ_m log p(g_m)`` for every pose ``(x, y, ψ)`` row of ``pose`` (N, ≥3): the echo points
+    ``pts`` (M, 2, body frame, m) in grid coordinates ``g = (R(ψ) p + t − origin) / h``, clipped
+    to the grid (whose outer rings hold the floor), read from the nearest node (``flat``, node
+    ``i·ny + j``) or from the cell's bilinear patch ``a + b f_y + c f_x + d f_x f_y``
+    (``patches``, cell ``i·(ny − 1) + j``). ``−inf`` for a pose that is not finite.
+    """
+    n, m = pose.shape[0], pts.shape[0]
+    out = np.empty(n)
+    shift = 0.5 if nearest else 0.0
+    hi_x, hi_y = nx - 1.001, ny - 1.001
+    # Far-off (finite) points and poses are clipped (±1e5 m, ±1e6 cells): they read the floor.
+    px = np.minimum(np.maximum(pts[:, 0], -1e5), 1e5)
+    py = np.minimum(np.maximum(pts[:, 1], -1e5), 1e5)
+    for i in range(n):
+        x, y, yaw = pose[i, 0], pose[i, 1], pose[i, 2]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(yaw)):
+            out[i] = -math.inf
+            continue
+        c, s = math.cos(yaw) * inv_h, math.sin(yaw) * inv_h
+        ox = min(max((x - origin_x) * inv_h + shift, -1e6), 1e6)
+        oy = min(max((y - origin_y) * inv_h + shift, -1e6), 1e6)
+        total = 0.0
+        for q in range(m):
+            gx = min(max(c * px[q] - s * py[q] + ox, 0.0), hi_x)
+            gy = min(max(s * px[q] + c * py[q] + oy, 0.0), hi_y)
+            ix, iy = int(gx), int(gy)  # ≥ 0: floor
+            if nearest:
+                total += flat[ix * ny + iy]
+            else:
+                fx, fy = gx - ix, gy - iy
+                k = ix * (ny - 1) + iy
+                total += (patches[k, 0] + patches[k, 1] * fy + patches[k, 2] * fx
+                          + patches[k, 3] * (fx * fy))
+        out[i] = total
+    return out
+
+
+@njit(cache=True)
+def _cholesky_ok(A: NDArray[np.float64]) -> bool:
+    """Whether the symmetric ``A`` is positive definite (and finite): Cholesky without storing
+    the factor beyond a scratch copy; NaN and inf fail."""
+    n = A.shape[0]
+    Lf = np.zeros((n, n))
+    for j in range(n):
+        d = A[j, j]
+        for q in range(j):
+            d -= Lf[j, q] * Lf[j, q]
+        if not d > 0.0 or not math.isfinite(d):
+            return False
+        d = math.sqrt(d)
+        Lf[j, j] = d
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for q in range(j):
+                v -= Lf[i, q] * Lf[j, q]
+            Lf[i, j] = v / d
+    return True
+
+
+@njit(cache=True)
+def ekf_accept(x: NDArray[np.float64], P: NDArray[np.float64], wrap_idx: NDArray[np.int64],
+               q_min_eig: float) -> tuple[bool, NDArray[np.float64], NDArray[np.float64]]:
+    """``(ok, x', P')``: ``x`` with the ``wrap_idx`` angles wrapped, ``P' = (P + Pᵀ)/2``; ok when
+    both are finite and ``P'`` is positive definite.
+
+    ``q_min_eig``: smallest eigenvalue of a ``Q`` just added to a positive semi-definite
+    ``F P Fᵀ`` (a predict), whose rounding is of order ``n·ε·tr(P)``: when it exceeds
+    ``1e-9·tr(P')`` the sum is positive definite and the Cholesky test is skipped; ``−inf``
+    always tests.
+    """
+    n = len(x)
+    xo = x.copy()
+    for i in wrap_idx:
+        xo[i] = _wrap(xo[i])
+    Po = np.empty((n, n))
+    ok = True
+    tr = 0.0
+    for i in range(n):
+        ok &= math.isfinite(xo[i])
+        for j in range(n):
+            v = 0.5 * (P[i, j] + P[j, i])
+            ok &= math.isfinite(v)
+            Po[i, j] = v
+        tr += Po[i, i]
+    if ok and not q_min_eig > 1e-9 * tr:
+        ok = _cholesky_ok(Po)
+    return ok, xo, Po
+
+
+@njit(cache=True)
+def _mm(A: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``A B`` by loops: on these sizes (≤ 9) a BLAS call costs more than the arithmetic."""
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    C = np.zeros((n, p))
+    for i in range(n):
+        for q in range(m):
+            a = A[i, q]
+            for j in range(p):
+                C[i, j] += a * B[q, j]
+    return C
+
+
+@njit(cache=True)
+def _spd_inverse(S: NDArray[np.float64]) -> tuple[bool, NDArray[np.float64]]:
+    """``(ok, S⁻¹)`` of a symmetric ``S`` by Gauss–Jordan without pivoting (stable for SPD: every
+    pivot is a Schur complement's diagonal, positive exactly when ``S`` is positive definite);
+    ok false when a pivot is not positive and finite."""
+    n = S.shape[0]
+    A = S.copy()
+    inv = np.eye(n)
+    for j in range(n):
+        d = A[j, j]
+        if not d > 0.0 or not math.isfinite(d):
+            return False, inv
+        for q in range(n):
+            A[j, q] /= d
+            inv[j, q] /= d
+        for i in range(n):
+            if i != j:
+                f = A[i, j]
+                for q in range(n):
+                    A[i, q] -= f * A[j, q]
+                    inv[i, q] -= f * inv[j, q]
+    return True, inv
+
+
+@njit(cache=True)
+def ekf_update(
+    x: NDArray[np.float64], P: NDArray[np.float64], H: NDArray[np.float64],
+    y: NDArray[np.float64], R: NDArray[np.float64], gate: float, wrap_idx: NDArray[np.int64],
+) -> tuple[int, float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One gated EKF update on the residual ``y = z ⊖ h(x)`` with ``H = ∂h/∂x`` (k, n)::
+
+        S = H P Hᵀ + R (symmetrised),  NIS = yᵀ S⁻¹ y
+        K = P Hᵀ S⁻¹,  x' = x + K y,  P' = (I − KH) P (I − KH)ᵀ + K R Kᵀ   (Joseph form)
+
+    then ``P'`` symmetrised and the ``wrap_idx`` angles of ``x'`` wrapped. Returns
+    ``(status, NIS, S, x', P')``: status 0 applied; not applied: 1 ``y`` or ``R`` not finite,
+    2 ``R`` not symmetric (within 1e-9 of its trace) or not positive definite, 3 ``S`` not
+    SPD, 4 NIS above ``gate``, 5 a result not finite or ``P'`` not SPD.
+    """
+    k = len(y)
+    S = np.full((k, k), math.nan)
+    finite = True
+    tr = 0.0
+    for i in range(k):
+        finite &= math.isfinite(y[i])
+        tr += R[i, i]
+        for j in range(k):
+            finite &= math.isfinite(R[i, j])
+    if not finite:
+        return 1, math.nan, S, x, P
+    for i in range(k):
+        for j in range(i):
+            if abs(R[i, j] - R[j, i]) > 1e-9 * tr:
+                return 2, math.nan, S, x, P
+    if not _cholesky_ok(R):
+        return 2, math.nan, S, x, P
+    Ht = H.T.copy()
+    PHt = _mm(P, Ht)
+    S = _mm(H, PHt) + R
+    S = 0.5 * (S + S.T)
+    ok, Si = _spd_inverse(S)
+    if not ok:
+        return 3, math.nan, S, x, P
+    Siy = _mm(Si, y.reshape(k, 1))
+    nis = 0.0
+    for i in range(k):
+        nis += y[i] * Siy[i, 0]
+    if not math.isfinite(nis):
+        return 3, nis, S, x, P
+    if nis > gate:
+        return 4, nis, S, x, P
+    K = _mm(PHt, Si)
+    Kt = K.T.copy()
+    A = P - _mm(K, PHt.T.copy())
+    x_new = x + _mm(K, y.reshape(k, 1))[:, 0]
+    P_new = A - _mm(_mm(A, Ht), Kt) + _mm(_mm(K, R), Kt)
+    ok, x_new, P_new = ekf_accept(x_new, P_new, wrap_idx, -math.inf)
+    return (0 if ok else 5), nis, S, x_new, P_new
+
+
+@njit(cache=True)
+def mean_pose(x: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weighted mean ``(x, y, ψ)`` of the rows ``(x, y, ψ, …)`` of ``x``, the yaw circular
+    (``atan2(Σ w sin ψ, Σ w cos ψ)``); weights ``w`` summing to 1."""
+    mx = my = ms = mc = 0.0
+    for i in range(x.shape[0]):
+        mx += w[i] * x[i, 0]
+        my += w[i] * x[i, 1]
+        ms += w[i] * math.sin(x[i, 2])
+        mc += w[i] * math.cos(x[i, 2])
+    return np.array([mx, my, math.atan2(ms, mc)])
+
+
+@njit(cache=True)
+def perturb(x: NDArray[np.float64], z: NDArray[np.float64], L: NDArray[np.float64],
+            wrap_idx: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``x + z Lᵀ`` (rows ``x`` (N, n), standard normals ``z`` (N, k), ``L`` (n, k)) with the
+    ``wrap_idx`` columns wrapped to (−π, π]: a draw from ``N(x_i, L Lᵀ)`` for every row."""
+    out = x.copy()
+    n, d = x.shape
+    k = z.shape[1]
+    for i in range(n):
+        for j in range(d):
+            acc = 0.0
+            for q in range(k):
+                acc += z[i, q] * L[j, q]
+            out[i, j] += acc
+        for j in wrap_idx:
+            out[i, j] = _wrap(out[i, j])
+    return out
