@@ -15,7 +15,7 @@ from filterpy.monte_carlo import systematic_resample as filterpy_systematic
 
 from navfilter.core.likelihood import LikelihoodField, segment_distance_m
 from navfilter.core.measurement import CompassHeading, DepthGauge, Measurement, ModelBase
-from navfilter.core.motion import ImuDrivenPlanar, MotionInput
+from navfilter.core.motion import ImuDrivenPlanar, ImuMotionNoise, MotionInput
 from navfilter.core.pf import ParticleEstimator, systematic_indices
 from navfilter.core.state import DIM, Belief, State
 from sonar.geometry import rotation, wrap_angle
@@ -462,7 +462,9 @@ def test_implausible_particles_are_replaced_or_clipped() -> None:
     x[:, State.VX] = 3.0
     pf.set_particles(x)
     assert pf.propagate(MotionInput.zero(), 2 * HALF_S_NS)
-    assert np.allclose(np.hypot(pf.particles[:, State.VX], pf.particles[:, State.VY]), 1.0)
+    speed = np.hypot(pf.particles[:, State.VX], pf.particles[:, State.VY])
+    # Clipped to 1 m/s, then the step's process noise (σ_v ≈ 0.01 m/s), bounded again.
+    assert np.all(speed <= 1.0) and np.all(speed > 0.95)
 
 
 def test_tracks_a_turning_vehicle_with_an_honest_covariance(rect_field: LikelihoodField) -> None:
@@ -730,6 +732,36 @@ def test_propagate_and_mean_pose_agree_with_predict_and_belief() -> None:
     u = MotionInput(np.array([0.1, -0.05]), 0.2)
     assert a.propagate(u, 10**9)
     belief = b.predict(u, 10**9)
-    np.testing.assert_array_equal(a.particles, b.particles)
     np.testing.assert_allclose(a.mean_pose(), belief.x[:3], atol=1e-12)
+    np.testing.assert_array_equal(a.particles, b.particles)
     assert not a.propagate(u, 10**9)  # same time: refused
+
+
+def test_undrawn_process_noise_is_in_the_belief_and_drawn_before_a_measurement() -> None:
+    """Predicts propagate the cloud and defer its process noise: the belief carries it as
+    ``Q(Δt)`` of the whole span, and the cloud draws it (one ``N(0, Q(Δt))``) before it meets a
+    measurement. Its covariance then matches the belief's (sampling error of 20 000 particles),
+    and both are the cloud's own plus what the EKF's model predicts for the span."""
+    noise = ImuMotionNoise(accel_sigma_mps2=0.3, gyro_sigma_rad_s=0.01)  # large, to be seen
+    motion = ImuDrivenPlanar(noise)
+    # A start tighter than the 1 s of noise to come, so that the noise dominates the figures.
+    P0 = np.diag([0.02, 0.02, 0.001, 0.01, 0.01, 0.02, 0.01, 0.01, 0.2]) ** 2
+    pf = ParticleEstimator(motion, 20000, np.random.default_rng(5),
+                           belief=Belief(0, np.r_[5.0, 2.0, 0, 0, 0, 0, 0, 0, 1.0], P0))
+    start = pf.belief.P
+    u = MotionInput(np.zeros(2), 0.0)
+    for k in range(1, 21):
+        assert pf.propagate(u, k * 50_000_000)  # 20 × 50 ms
+    P = pf.belief.P
+    F = motion.F(pf.belief.x, u, 1.0)
+    expected = F @ start @ F.T + motion.Q(pf.belief.x, u, 1.0)
+    q = motion.Q(pf.belief.x, u, 1.0)
+    for i, j in [(0, 0), (0, 3), (3, 3), (2, 2), (1, 4)]:
+        assert q[i, j] > 0.5 * expected[i, j]  # the noise is most of it
+        assert P[i, j] == pytest.approx(expected[i, j], rel=0.05), (i, j)
+    assert pf.update(Measurement(10**9, np.array([0.0]), np.array([[1e6]]), _PositionX(), "x",
+                                 math.inf)).accepted  # uninformative: the cloud as it was
+    drawn = pf.belief.P
+    for i, j in [(0, 0), (0, 3), (3, 3), (2, 2), (1, 4)]:
+        assert drawn[i, j] == pytest.approx(P[i, j], rel=0.05), (i, j)
+    assert pf.ess > 0.99 * 20000

@@ -10,10 +10,16 @@ still gives a symmetric positive-definite ``P``.
 
 Predict
 -------
-Every particle moves by the motion model, vectorised, with process noise drawn from the model's
-``Q`` (evaluated at the weighted mean; the model's noise does not depend on the state)::
+Every particle moves by the motion model (one compiled pass, :mod:`navfilter.core.kernels`),
+with process noise from the model's ``Q`` (the model's noise does not depend on the state)::
 
-    x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(x̄, u, Δt)   (eigen square root)
+    x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(u, Δt)   (block Cholesky)
+
+The noise is drawn when the cloud next meets a measurement (or hands out its particles), for
+the whole span ``T`` since the last draw at once, ``L Lᵀ = Q(T)``: ``Q`` integrates white noise
+over any step, so this is the same model to first order in the heading's noise, and a predict
+costs no normals. Until then the belief adds ``Q(T)`` to the cloud's covariance. (A model whose
+``Q`` depends on the state draws at every predict, ``Q`` at the weighted mean.)
 
 Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
 refused and counted (``time_backwards`` / ``zero_dt``), a non-finite or absurd input too
@@ -326,6 +332,7 @@ class ParticleSnapshot:
     pending_injection: int = 0
     depth_var_m2: float = 0.0
     calm_updates: int = 0
+    undrawn_noise_s: tuple[float, float] = (0.0, 0.0)
 
 
 class ParticleEstimator:
@@ -507,7 +514,9 @@ class ParticleEstimator:
         self._logw = np.zeros(0)
         self._t_ns = 0
         self._q_key: tuple[object, float, float] | None = None
-        self._q_cached: tuple[NDArray[np.float64], NDArray[np.float64]] = (np.zeros((DIM, DIM)),) * 2
+        self._q_cached = np.zeros((DIM, DIM))
+        self._undrawn = (0.0, 0.0)
+        """``(Δt, unmeasured Δt)`` (s) propagated since the process noise was last drawn."""
         self._belief: Belief | None = None
         self._pool: PoolMap | None = field.pool if field is not None else None
         self.w_slow = 0.0
@@ -538,7 +547,8 @@ class ParticleEstimator:
 
     @property
     def particles(self) -> NDArray[np.float64]:
-        """A copy of the particles ``(N, DIM)``."""
+        """A copy of the particles ``(N, DIM)`` (with the process noise drawn)."""
+        self._diffuse()
         return self._x.copy()
 
     @property
@@ -600,6 +610,8 @@ class ParticleEstimator:
         if self._belief is None:
             w = np.exp(self._logw)
             mean, cov = weighted_mean_cov(self._x, w, _ANG)
+            if self._undrawn[0] > 0.0:  # the noise not yet drawn, by its covariance
+                cov += self._undrawn_q()
             mean[State.Z] = self._x[0, State.Z]
             cov[State.Z, :] = cov[:, State.Z] = 0.0
             cov[State.Z, State.Z] = self._depth_var
@@ -620,7 +632,7 @@ class ParticleEstimator:
         """The full filter state (copies), for :meth:`restore`."""
         return ParticleSnapshot(self._t_ns, self._x.copy(), self._logw.copy(), self.w_slow,
                                 self.w_fast, self._heading_prior, self._pending_injection,
-                                self._depth_var, self._calm)
+                                self._depth_var, self._calm, self._undrawn)
 
     def restore(self, s: ParticleSnapshot) -> None:
         """Return to a :meth:`snapshot` (not counted as a reset)."""
@@ -632,6 +644,7 @@ class ParticleEstimator:
         self._pending_injection = s.pending_injection
         self._depth_var = s.depth_var_m2
         self._calm = s.calm_updates
+        self._undrawn = s.undrawn_noise_s
         self._changed()
 
     # Initialisation ------------------------------------------------------------------------
@@ -685,6 +698,7 @@ class ParticleEstimator:
         self.w_slow = self.w_fast = 0.0
         self._pending_injection = 0
         self._calm = 0
+        self._undrawn = (0.0, 0.0)
         self._changed()
 
     def global_init(
@@ -788,23 +802,27 @@ class ParticleEstimator:
             return False
         dt = (t_ns - self._t_ns) * 1e-9
         motion = self.motion
+        z: NDArray[np.float64] | None = None
         if motion.Q_DEPENDS_ON_STATE:
+            self._diffuse()
             Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
             L = _planar_sqrt(Q)
+            z = self.rng.standard_normal((len(self._x), L.shape[1])) if L.size else None
         else:
-            # Q of Δt and the input's gap only: made (with its square root) once per distinct
-            # step, as the EKF reuses its Q.
+            # Q of Δt and the input's gap only: made once per distinct step, as the EKF reuses
+            # its Q. Its draw waits for the next measurement (_diffuse).
             key = (motion, dt, u.unmeasured_s)
             if key != self._q_key:
-                Q = motion.Q(self._x[0], u, dt)
-                self._q_key, self._q_cached = key, (Q, _planar_sqrt(Q))
-            Q, L = self._q_cached
-        z = self.rng.standard_normal((len(self._x), L.shape[1])) if L.size else None
+                self._q_key, self._q_cached = key, motion.Q(self._x[0], u, dt)
+            Q, L = self._q_cached, None
         x, m = motion.f_sampled(self._x, u, dt, z, L)
         if not self._keep_finite(x, float(m[0])):
             self._counters["numerical"] += 1
             return False
         self._bound_particles(m[1:] if m[0] <= _ABSURD else None)
+        if z is None:
+            t_s, gap_s = self._undrawn
+            self._undrawn = (t_s + dt, gap_s + min(u.unmeasured_s, dt))
         self._depth_var += float(Q[State.Z, State.Z])
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
@@ -865,6 +883,32 @@ class ParticleEstimator:
         self._x = x
         return True
 
+    def _undrawn_q(self) -> NDArray[np.float64]:
+        """``Q`` over the propagation not yet diffused (``_undrawn``), depth excluded."""
+        t_s, gap_s = self._undrawn
+        Q = self.motion.Q(self._x[0], MotionInput(np.zeros(2), 0.0, 0.0, gap_s), t_s)
+        Q[State.Z, :] = Q[:, State.Z] = 0.0  # already in the depth substate's variance
+        return Q
+
+    def _diffuse(self) -> None:
+        """Draw the process noise of the propagation since the last draw, ``N(0, Q(Δt))`` for the
+        whole ``Δt`` at once (``Q`` integrates white noise over any step, so one draw for the
+        sum is the same model as one per predict to first order in the heading's noise); the
+        propagation itself ran at every predict. Done before the cloud meets a measurement: a
+        predict then costs no normals (8 per particle, half of a predict's time)."""
+        if self._undrawn[0] <= 0.0:
+            return
+        L = _planar_sqrt(self._undrawn_q())
+        self._undrawn = (0.0, 0.0)
+        if not L.size:
+            return
+        x = perturb(self._x, self.rng.standard_normal((len(self._x), L.shape[1])), L, _ANG_IDX)
+        if self._keep_finite(x, float(np.max(np.abs(x)))):
+            self._bound_particles()
+        else:
+            self._counters["numerical"] += 1
+        self._changed()
+
     def _replace_rows(self, x: NDArray[np.float64], bad: NDArray[np.bool_], n_bad: int) -> None:
         """Replace the ``n_bad`` rows ``bad`` of the cloud ``x`` by copies of the other rows,
         drawn by weight (systematic), with their log-weights; renormalise."""
@@ -905,6 +949,7 @@ class ParticleEstimator:
             y = z - self._x[0, State.Z]
             S = R + self._depth_var
         else:
+            self._diffuse()
             w = np.exp(self._logw)
             zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
             ang = np.asarray(model.angular, dtype=bool)
@@ -975,6 +1020,7 @@ class ParticleEstimator:
             return UpdateReport(t_ns, "echoes", False, "no finite echo points", empty_y, empty_s,
                                 math.nan)
         self._counters["echo_updates"] += 1
+        self._diffuse()
         field = self.field
         if (self.tracking_field is not None and self._calm >= self.tracking_after
                 and len(self._x) == self.n_particles
