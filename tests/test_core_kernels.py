@@ -63,13 +63,16 @@ def test_perturb_draws_the_asked_covariance_and_wraps() -> None:
 def test_propagate_cloud_reports_maxima_and_nan() -> None:
     x = np.zeros((4, 9))
     x[1, 3], x[2, 7], x[3, 0] = -2.0, 0.5, 40.0
-    none = np.zeros((0, 0))
-    out, m = propagate_cloud(x, none, none, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)
+    out, m = propagate_cloud(x, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)
     assert out[1, 0] == pytest.approx(-0.2) and out[3, 0] == 40.0
     np.testing.assert_allclose(m, [40.0, 2.0, 0.05, 0.0, 0.5], rtol=1e-15)  # vy = φ₁·(−b_ay)
     x[2, 4] = np.nan
-    assert math.isnan(propagate_cloud(x, none, none, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1,
-                                      0.005)[1][0])
+    assert math.isnan(propagate_cloud(x, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)[1][0])
+
+
+def test_perturb_refuses_mismatched_shapes() -> None:
+    with pytest.raises(ValueError, match="perturb"):
+        perturb(np.zeros((4, 9)), np.zeros((3, 8)), np.zeros((9, 8)), ANG)
 
 
 def _state() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

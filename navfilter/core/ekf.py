@@ -13,10 +13,12 @@ Update (measurement ``z``, model ``h``, noise ``R``)::
     K = P⁻ Hᵀ S⁻¹,  x = x⁻ + K y,  P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ   (Joseph form)
 
 filterpy's ``ExtendedKalmanFilter`` holds the state and predicts. Its ``update`` (the Joseph form
-too) is written out here instead, on the ``PHᵀ``, ``S`` and angle-aware residual the gate has
-computed already: filterpy's recomputes them, inverts ``S`` with ``scipy.linalg.inv`` and
-deep-copies ``z`` (``bench/navigation.py``'s predict + wall update: 13 600 → 18 400 steps/s).
-P is then symmetrised and the angles re-wrapped.
+too) is written out instead, with the gate and the guards, as one compiled call
+(:func:`navfilter.core.kernels.ekf_update`): filterpy's recomputes ``PHᵀ`` and ``S`` after the
+gate, inverts ``S`` with ``scipy.linalg.inv`` and deep-copies ``z``, and on these sizes every
+NumPy call costs more than its arithmetic (``bench/navigation.py``'s predict + wall update:
+13 600 → 18 400 steps/s written out in NumPy; then, side by side on a slower phase of the host,
+10 600–14 300 → 29 400–36 800 compiled). P is then symmetrised and the angles re-wrapped.
 
 Guards: a step that would leave a non-finite state or a covariance that is not symmetric positive
 definite is undone and counted (``counters["numerical"]``); the estimator never hands out such a

@@ -78,42 +78,23 @@ def motion_step(
 
 @njit(cache=True)
 def propagate_cloud(
-    x: NDArray[np.float64], z: NDArray[np.float64], L: NDArray[np.float64],
-    a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
+    x: NDArray[np.float64], a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
     decay: float, phi1: float, phi2: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``x' = wrap(f(x, u, Δt) + z Lᵀ)`` for every row (``z`` empty: no noise).
-
-    ``f`` is :meth:`ImuDrivenPlanar.f` (``ψ_m = ψ + ½ψ̇Δt``, ``a_m = R(ψ_m)(a_b − b_a)``,
-    ``p' = p + φ₁v + φ₂a_m``, ``v' = e^{−cΔt}v + φ₁a_m``, ``ψ' = ψ + ψ̇Δt``, ``z' = z + v_zΔt``);
-    ``z`` (N, k) are standard normals and ``L`` (DIM, k) the square root of the process noise.
+    """``x' = f(x, u, Δt)`` for every row: :meth:`ImuDrivenPlanar.f` (``ψ_m = ψ + ½ψ̇Δt``,
+    ``a_m = R(ψ_m)(a_b − b_a)``, ``p' = p + φ₁v + φ₂a_m``, ``v' = e^{−cΔt}v + φ₁a_m``,
+    ``ψ' = ψ + ψ̇Δt``, ``z' = z + v_zΔt``, angles wrapped).
 
     Returns ``(x', m)`` with ``m = (max|x'_ij|, max|vx|, max|vy|, max|b_ax|, max|b_ay|)`` over
     the cloud; ``m[0]`` is NaN when any element is NaN.
     """
     n, d = x.shape
-    k = z.shape[1] if z.shape[0] == n else 0
     out = np.empty((n, d))
     m = np.zeros(5)
     nan = False
     ab0, ab1 = a_body[0], a_body[1]
-    # L's non-zero entries: a block-diagonal process noise has a handful (10 of 81 here).
-    rows = np.empty(d * max(k, 1), np.int64)
-    cols = np.empty(d * max(k, 1), np.int64)
-    vals = np.empty(d * max(k, 1))
-    nnz = 0
-    for j in range(d):
-        for q in range(k):
-            if L[j, q] != 0.0:
-                rows[nnz], cols[nnz], vals[nnz] = j, q, L[j, q]
-                nnz += 1
     for i in range(n):
         _step_row(x[i], out[i], ab0, ab1, yaw_rate, vz, dt, decay, phi1, phi2)
-        if k:
-            for t in range(nnz):
-                out[i, rows[t]] += vals[t] * z[i, cols[t]]
-            out[i, 2] = _wrap(out[i, 2])
-            out[i, 5] = _wrap(out[i, 5])
         for j in range(d):
             v = abs(out[i, j])
             if v > m[0]:
@@ -378,15 +359,28 @@ def mean_pose(x: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.floa
 def perturb(x: NDArray[np.float64], z: NDArray[np.float64], L: NDArray[np.float64],
             wrap_idx: NDArray[np.int64]) -> NDArray[np.float64]:
     """``x + z Lᵀ`` (rows ``x`` (N, n), standard normals ``z`` (N, k), ``L`` (n, k)) with the
-    ``wrap_idx`` columns wrapped to (−π, π]: a draw from ``N(x_i, L Lᵀ)`` for every row."""
-    out = x.copy()
+    ``wrap_idx`` columns wrapped to (−π, π]: a draw from ``N(x_i, L Lᵀ)`` for every row. Only
+    ``L``'s non-zero entries are multiplied (a block-diagonal process noise has 10 of 72); each
+    row's sum runs in column order, as the dense product's would."""
     n, d = x.shape
     k = z.shape[1]
+    if z.shape[0] != n or L.shape[0] != d or L.shape[1] != k:
+        raise ValueError("perturb: z must be (N, k) and L (n, k) for x (N, n)")
+    start = np.zeros(d + 1, np.int64)  # L's non-zeros by row (CSR)
+    cols = np.empty(d * k, np.int64)
+    vals = np.empty(d * k)
+    for j in range(d):
+        start[j + 1] = start[j]
+        for q in range(k):
+            if L[j, q] != 0.0:
+                cols[start[j + 1]], vals[start[j + 1]] = q, L[j, q]
+                start[j + 1] += 1
+    out = x.copy()
     for i in range(n):
         for j in range(d):
             acc = 0.0
-            for q in range(k):
-                acc += z[i, q] * L[j, q]
+            for t in range(start[j], start[j + 1]):
+                acc += vals[t] * z[i, cols[t]]
             out[i, j] += acc
         for j in wrap_idx:
             out[i, j] = _wrap(out[i, j])

@@ -67,7 +67,6 @@ STANDARD_GRAVITY_MPS2 = 9.80665
 _X, _Y, _YAW, _VX, _VY = State.X, State.Y, State.YAW, State.VX, State.VY
 _HDG, _BAX, _BAY, _Z = State.HDG_OFF, State.BAX, State.BAY, State.Z
 
-_NO_NOISE = np.zeros((0, 0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,23 +207,15 @@ class ImuDrivenPlanar:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim == 1:
             return self.f_and_F(x, u, dt_s)[0]
-        return self.f_sampled(x.reshape(-1, DIM), u, dt_s)[0].reshape(x.shape)
+        return self.f_cloud(x.reshape(-1, DIM), u, dt_s)[0].reshape(x.shape)
 
-    def f_sampled(self, x: NDArray[np.float64], u: MotionInput, dt_s: float,
-                  z: NDArray[np.float64] | None = None, L: NDArray[np.float64] | None = None
-                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Particles ``(N, DIM)``: ``wrap(f(x) + z Lᵀ)`` in one compiled pass
-        (:func:`navfilter.core.kernels.propagate_cloud`, which also returns the cloud's maxima).
-
-        ``z`` (N, k) standard normals and ``L`` (DIM, k) a square root of the process noise, or
-        neither (no noise).
-        """
+    def f_cloud(self, x: NDArray[np.float64], u: MotionInput, dt_s: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``f`` of particles ``(N, DIM)`` in one compiled pass, with the cloud's maxima
+        (:func:`navfilter.core.kernels.propagate_cloud`)."""
         decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
-        if z is None or L is None:
-            z, L = _NO_NOISE, _NO_NOISE
-        return propagate_cloud(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(z),
-                               np.ascontiguousarray(L), u.accel_body_mps2, u.yaw_rate_rad_s,
-                               u.vz_mps, float(dt_s), decay, phi1, phi2)
+        return propagate_cloud(np.ascontiguousarray(x, dtype=np.float64), u.accel_body_mps2,
+                               u.yaw_rate_rad_s, u.vz_mps, float(dt_s), decay, phi1, phi2)
 
     def f_and_F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

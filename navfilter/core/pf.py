@@ -802,27 +802,21 @@ class ParticleEstimator:
             return False
         dt = (t_ns - self._t_ns) * 1e-9
         motion = self.motion
-        z: NDArray[np.float64] | None = None
-        if motion.Q_DEPENDS_ON_STATE:
-            self._diffuse()
-            Q = motion.Q(_wsum(np.exp(self._logw), self._x), u, dt)
-            L = _planar_sqrt(Q)
-            z = self.rng.standard_normal((len(self._x), L.shape[1])) if L.size else None
-        else:
-            # Q of Δt and the input's gap only: made once per distinct step, as the EKF reuses
-            # its Q. Its draw waits for the next measurement (_diffuse).
-            key = (motion, dt, u.unmeasured_s)
-            if key != self._q_key:
-                self._q_key, self._q_cached = key, motion.Q(self._x[0], u, dt)
-            Q, L = self._q_cached, None
-        x, m = motion.f_sampled(self._x, u, dt, z, L)
+        # Q of Δt and the input's gap only: made once per distinct step, as the EKF reuses its
+        # Q (for the depth and the heading prior here); the cloud's draw waits (_diffuse).
+        key = (motion, dt, u.unmeasured_s)
+        if key != self._q_key or motion.Q_DEPENDS_ON_STATE:
+            self._q_key, self._q_cached = key, motion.Q(self._x[0], u, dt)
+        Q = self._q_cached
+        x, m = motion.f_cloud(self._x, u, dt)
         if not self._keep_finite(x, float(m[0])):
             self._counters["numerical"] += 1
             return False
         self._bound_particles(m[1:] if m[0] <= _ABSURD else None)
-        if z is None:
-            t_s, gap_s = self._undrawn
-            self._undrawn = (t_s + dt, gap_s + min(u.unmeasured_s, dt))
+        t_s, gap_s = self._undrawn
+        self._undrawn = (t_s + dt, gap_s + min(u.unmeasured_s, dt))
+        if motion.Q_DEPENDS_ON_STATE:  # at this state: drawn now, Q at the weighted mean
+            self._diffuse()
         self._depth_var += float(Q[State.Z, State.Z])
         self._t_ns = int(t_ns)
         if self._heading_prior is not None:
@@ -886,7 +880,8 @@ class ParticleEstimator:
     def _undrawn_q(self) -> NDArray[np.float64]:
         """``Q`` over the propagation not yet diffused (``_undrawn``), depth excluded."""
         t_s, gap_s = self._undrawn
-        Q = self.motion.Q(self._x[0], MotionInput(np.zeros(2), 0.0, 0.0, gap_s), t_s)
+        x = _wsum(np.exp(self._logw), self._x) if self.motion.Q_DEPENDS_ON_STATE else self._x[0]
+        Q = self.motion.Q(x, MotionInput(np.zeros(2), 0.0, 0.0, gap_s), t_s)
         Q[State.Z, :] = Q[:, State.Z] = 0.0  # already in the depth substate's variance
         return Q
 
@@ -1301,8 +1296,8 @@ class ParticleEstimator:
 def _planar_sqrt(Q: NDArray[np.float64]) -> NDArray[np.float64]:
     """``L`` (DIM, k) with ``L Lᵀ = Q`` for the particles' process noise, one column per state
     with noise: none on Z, whose ``Q_zz`` goes into the depth substate's variance ("Depth").
-    A Cholesky factor (block-diagonal like ``Q``: a few non-zeros for the propagation's
-    loop, ``kernels.propagate_cloud``), or the eigen square root when that fails."""
+    A Cholesky factor (block-diagonal like ``Q``: 10 non-zeros for ``kernels.perturb``), or
+    the eigen square root when that fails."""
     Qp = Q.copy()
     Qp[State.Z, :] = Qp[:, State.Z] = 0.0
     keep = np.flatnonzero(np.diag(Qp) > 0.0)
