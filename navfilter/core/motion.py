@@ -68,7 +68,6 @@ _X, _Y, _YAW, _VX, _VY = State.X, State.Y, State.YAW, State.VX, State.VY
 _HDG, _BAX, _BAY, _Z = State.HDG_OFF, State.BAX, State.BAY, State.Z
 
 
-
 @dataclass(frozen=True, eq=False)
 class MotionInput:
     """Control of one prediction step.
