@@ -754,8 +754,8 @@ def test_undrawn_process_noise_is_in_the_belief_and_drawn_before_a_measurement()
         assert pf.propagate(u, k * 50_000_000)  # 20 × 50 ms
     P = pf.belief.P
     F = motion.F(pf.belief.x, u, 1.0)
-    expected = F @ start @ F.T + motion.Q(pf.belief.x, u, 1.0)
     q = motion.Q(pf.belief.x, u, 1.0)
+    expected = F @ start @ F.T + q
     for i, j in [(0, 0), (0, 3), (3, 3), (2, 2), (1, 4)]:
         assert q[i, j] > 0.5 * expected[i, j]  # the noise is most of it
         assert P[i, j] == pytest.approx(expected[i, j], rel=0.05), (i, j)

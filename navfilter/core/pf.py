@@ -781,15 +781,16 @@ class ParticleEstimator:
     # Predict -------------------------------------------------------------------------------
 
     def predict(self, u: MotionInput, t_ns: int) -> Belief:
-        """Propagate every particle to ``t_ns`` under ``u`` with sampled process noise; refused
-        (cloud unchanged, counted) when ``t_ns`` is not after the current time or ``u`` is not
-        finite. Returns the belief (:meth:`propagate` skips forming it)."""
+        """Propagate every particle to ``t_ns`` under ``u``, its process noise drawn before the
+        next measurement (module docstring, "Predict"); refused (cloud unchanged, counted) when
+        ``t_ns`` is not after the current time or ``u`` is not finite. Returns the belief
+        (:meth:`propagate` skips forming it)."""
         self.propagate(u, t_ns)
         return self.belief
 
     def propagate(self, u: MotionInput, t_ns: int) -> bool:
-        """:meth:`predict` without forming the belief (its weighted covariance is a quarter of
-        a predict's cost); true when the step was applied."""
+        """:meth:`predict` without forming the belief (its weighted covariance costs more than the
+        propagation); true when the step was applied."""
         self._require()
         if t_ns <= self._t_ns:
             self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
@@ -893,7 +894,7 @@ class ParticleEstimator:
         predict then costs no normals (8 per particle, half of a predict's time)."""
         if self._undrawn[0] <= 0.0:
             return
-        L = _planar_sqrt(self._undrawn_q())
+        L = _noise_sqrt(self._undrawn_q())
         self._undrawn = (0.0, 0.0)
         if not L.size:
             return
@@ -1293,15 +1294,12 @@ class ParticleEstimator:
         return src
 
 
-def _planar_sqrt(Q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``L`` (DIM, k) with ``L Lᵀ = Q`` for the particles' process noise, one column per state
-    with noise: none on Z, whose ``Q_zz`` goes into the depth substate's variance ("Depth").
-    A Cholesky factor (block-diagonal like ``Q``: 10 non-zeros for ``kernels.perturb``), or
-    the eigen square root when that fails."""
-    Qp = Q.copy()
-    Qp[State.Z, :] = Qp[:, State.Z] = 0.0
-    keep = np.flatnonzero(np.diag(Qp) > 0.0)
-    sub = Qp[np.ix_(keep, keep)]
+def _noise_sqrt(Q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``L`` (DIM, k) with ``L Lᵀ = Q``, one column per state with noise (``Q_ii > 0``; Z has
+    none here, ``_undrawn_q``). A Cholesky factor (block-diagonal like ``Q``: 10 non-zeros for
+    ``kernels.perturb``), or the eigen square root when that fails."""
+    keep = np.flatnonzero(np.diag(Q) > 0.0)
+    sub = Q[np.ix_(keep, keep)]
     try:
         L_sub = np.linalg.cholesky(0.5 * (sub + sub.T))
     except np.linalg.LinAlgError:
