@@ -26,7 +26,11 @@ earliest strong energy is the wall itself. Why 6 dB below the peak and not half-
 display is logarithmic (~5 counts per dB), so half-way from floor to peak in counts is ~24 dB down,
 deep in the skirt of the 2° horizontal beam. At incidence ``i`` that skirt reaches the wall
 ``r tan i · Δφ`` earlier than the beam axis does, a bias of several centimetres at 30° (measured
-on the simulator: −4 cm at 20–30°, against ±0.4 cm for the 6 dB edge at every incidence).
+on the simulator: −4 cm at 20–30°). The 6 dB edge is biased too, by less, and the bias is
+smooth enough to undo when the incidence is known (from the map at the estimated pose):
+:func:`incidence_corrected_range_m` (simulated, 15 702 echoes of 11 runs, medians at 2–4 m:
++1.1 cm at 0–15°, −1.8 at 30–45°, −4.6 at 45–60°, −9 at 60–68°; corrected, within ±1 cm in
+every cell of range 1–15 m and incidence up to 68°).
 
 Lines (per sweep)
 -----------------
@@ -86,6 +90,7 @@ __all__ = [
     "detect_scan",
     "extract_features",
     "fit_line_tls",
+    "incidence_corrected_range_m",
     "intersect_walls",
     "pose_fix",
 ]
@@ -460,6 +465,26 @@ def detect_scan(
     ranges = scan.ranges_m(speed_of_sound_m_s)
     r, s, f, sig = _detect_rows(scan.intensities, ranges, config)
     return BeamDetections(r, s, f, sig)
+
+
+def incidence_corrected_range_m(
+    range_m: NDArray[np.float64], cos_incidence: NDArray[np.float64], normal_bias_m: float,
+    shortening_m: float, full_range_m: float, max_tan: float = 2.5,
+) -> NDArray[np.float64]:
+    """Leading-edge ranges ``r`` (m) freed of their bias at incidence ``i`` on the wall::
+
+        r_true = r − b₀ + a · min(tan i, max_tan) · min(r, r_a) / r_a
+
+    ``b₀ = normal_bias_m`` is the edge's offset at normal incidence (pulse and sample averaging);
+    ``a = shortening_m`` the shortening per unit ``tan i`` of the 2° beam's near edge, which meets
+    an oblique wall first. It grows with range only up to ``r_a = full_range_m``: farther, the
+    weaker echo crosses its threshold nearer the beam's axis. ``max_tan`` (68°) bounds it where
+    grazing echoes are no longer a line's. Zero ``b₀`` and ``a`` leave the ranges as they are.
+    """
+    r = np.asarray(range_m, dtype=np.float64)
+    c = np.clip(np.asarray(cos_incidence, dtype=np.float64), 1e-9, 1.0)
+    tan_i = np.minimum(np.sqrt(1.0 - c * c) / c, max_tan)
+    return r - normal_bias_m + shortening_m * tan_i * np.minimum(r, full_range_m) / full_range_m
 
 
 # --------------------------------------------------------------------------------------------

@@ -170,20 +170,23 @@ class PoolMap:
     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
         """First hit of rays from ``origin_m`` (map frame) along map bearings ``bearing_rad``.
 
-        Returns ``(range_m, segment, cos_incidence)`` per ray: range (``inf`` if nothing within
+        ``origin_m`` is one origin ``(2,)`` for every ray or one per ray ``(R, 2)``. Returns
+        ``(range_m, segment, cos_incidence)`` per ray: range (``inf`` if nothing within
         ``max_range_m``), index into :attr:`segments_m` (−1 when no hit) and ``|cos|`` of the angle
         between the ray and the segment normal.
         """
-        o = np.asarray(origin_m, dtype=np.float64).reshape(2)
+        o = np.asarray(origin_m, dtype=np.float64)
         b = np.atleast_1d(np.asarray(bearing_rad, dtype=np.float64))
+        if o.shape != (2,) and o.shape != (len(b), 2):
+            raise ValueError(f"origin_m must have shape (2,) or ({len(b)}, 2), got {o.shape}")
         d = np.stack([np.cos(b), np.sin(b)], axis=-1)  # (R, 2)
         s0 = self.segments_m[:, 0]
         e = self.segments_m[:, 1] - s0  # (K, 2)
-        w = s0 - o  # (K, 2)
+        w = s0[None] - o.reshape(-1, 1, 2)  # (1 or R, K, 2)
         den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (R, K)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            t = (w[None, :, 0] * e[None, :, 1] - w[None, :, 1] * e[None, :, 0]) / den
-            u = (w[None, :, 0] * d[:, None, 1] - w[None, :, 1] * d[:, None, 0]) / den
+            t = (w[..., 0] * e[None, :, 1] - w[..., 1] * e[None, :, 0]) / den
+            u = (w[..., 0] * d[:, None, 1] - w[..., 1] * d[:, None, 0]) / den
         ok = (np.abs(den) > 1e-12) & (t > 1e-9) & (u >= 0) & (u <= 1) & (t <= max_range_m)
         t = np.where(ok, t, np.inf)
         seg = np.argmin(t, axis=1)

@@ -23,6 +23,7 @@ from sonar.lines import (
     detect_scan,
     extract_features,
     fit_line_tls,
+    incidence_corrected_range_m,
     intersect_walls,
     pose_fix,
 )
@@ -480,3 +481,46 @@ def test_l_pool_on_the_simulator_is_a_unique_fix() -> None:
     b = fix.best
     assert abs(b.x_m - 7.0) < 0.05 and abs(b.y_m - 2.2) < 0.05
     assert abs(b.yaw_rad - yaw) < math.radians(0.5)
+
+
+def test_incidence_correction_removes_the_leading_edges_oblique_bias() -> None:
+    """On the simulated Ping360 (the bench scenarios' set-up, still at 3–4 m from three walls),
+    the leading edge is short at oblique incidence; the correction with the pipeline's defaults
+    leaves every incidence band's median within 1 cm of the ray-cast range."""
+    from navfilter.fusion.pipeline import PipelineConfig
+    from navfilter.runtime.vehiclesim import get_scenario
+    from sonar.sim import SonarSimulator, static_trajectory
+
+    sc = get_scenario("static")
+    pool = PoolMap.rectangle(25.0, 7.0)
+    sim = SonarSimulator(pool, sc.sonar, sc.mount, rng=np.random.default_rng(11))
+    cfg = PipelineConfig(pool)
+    angles = np.tile(np.arange(0, 400, 2), 3)
+    pings = sim.sweep(static_trajectory(21.0, 3.0, 0.3), 0, angles)
+    rows = []
+    for p in pings:
+        r, _ = detect_ping(p.intensities, sample_ranges_m(p.n_samples, p.sample_period_ticks),
+                           cfg.lines)
+        truth, _, cos_inc = pool.raycast((21.0, 3.0), 0.3 + sc.mount.bearing_rad(p.angle_grad))
+        if math.isfinite(r) and abs(r - truth[0]) < 0.3:
+            rows.append((r, truth[0], cos_inc[0]))
+    r, truth, cos_inc = np.array(rows).T
+    fixed = incidence_corrected_range_m(r, cos_inc, cfg.echo_normal_bias_m,
+                                        cfg.echo_shortening_m, cfg.echo_shortening_full_range_m)
+    inc_deg = np.degrees(np.arccos(cos_inc))
+    bands = [(0, 15), (15, 30), (30, 45), (45, 60)]
+    raw = [float(np.median((r - truth)[(inc_deg >= a) & (inc_deg < b)])) for a, b in bands]
+    new = [float(np.median((fixed - truth)[(inc_deg >= a) & (inc_deg < b)])) for a, b in bands]
+    assert raw[0] > 0.005 and raw[3] < -0.03, raw  # +1 cm square on, −3 cm or worse at 45–60°
+    assert max(abs(v) for v in new) < 0.01, new
+
+
+def test_incidence_corrected_range_formula() -> None:
+    r = np.array([1.0, 2.0, 4.0, 4.0, 4.0])
+    cos_i = np.cos(np.radians([45.0, 45.0, 45.0, 0.0, 85.0]))
+    out = incidence_corrected_range_m(r, cos_i, 0.01, 0.04, 2.0)
+    # r − b₀ + a · min(tan i, 2.5) · min(r, 2)/2
+    np.testing.assert_allclose(out, [1.0 - 0.01 + 0.04 * 0.5, 2.0 - 0.01 + 0.04,
+                                     4.0 - 0.01 + 0.04, 4.0 - 0.01, 4.0 - 0.01 + 0.04 * 2.5],
+                               atol=1e-12)
+    np.testing.assert_array_equal(incidence_corrected_range_m(r, cos_i, 0.0, 0.0, 2.0), r)

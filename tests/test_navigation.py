@@ -382,3 +382,60 @@ def test_fix_motion_config_checked() -> None:
         PipelineConfig(POOL_25X7, fix_iterations=-1)
     with pytest.raises(ValueError, match="deskew_iterations"):
         PipelineConfig(POOL_25X7, deskew_iterations=-1)
+
+
+def _wall_errors(run: SimulatedRun, **kw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Angle (rad) and distance (m) errors of the EKF's extracted walls after 30 s against the
+    map's walls seen from the true pose at each sector's reference time."""
+    sc = run.scenario
+    cfg = PipelineConfig(sc.pool, mount=sc.mount, map_heading_rad=sc.map_heading_rad, **kw)
+    pl = NavigationPipeline.with_ekf(cfg, NOISE)
+    seen: list[tuple[int, object]] = []
+    for ev in run.events:
+        pl.step(ev)
+        if pl.extractions and (not seen or pl.extractions[-1][0] != seen[-1][0]):
+            seen.append(pl.extractions[-1])
+    pl.flush()
+    err = []
+    for t, ext in seen:
+        if t < 30 * NS:
+            continue
+        x, y, yaw = run.truth_xy_yaw(int(t))
+        for w in ext.walls:  # type: ignore[attr-defined]
+            for mw in sc.pool.walls:
+                line = mw.line.in_body((x, y), yaw)
+                ea = math.remainder(w.normal_rad - line.normal_rad, 2 * math.pi)
+                ed = w.distance_m - line.distance_m
+                if abs(ea) < math.radians(5.0) and abs(ed) < 0.3:
+                    err.append((ea, ed))
+    e = np.array(err)
+    return e[:, 0], e[:, 1]
+
+
+def test_incidence_correction_straightens_the_lpool_walls() -> None:
+    """The small L-pool's walls are seen obliquely from one side: uncorrected, the short
+    oblique echoes tilt them and the normal-incidence ones push them out. Seeds 0–2, walls after
+    30 s: with the correction the walls' rms angle error is at least a tenth smaller and their
+    mean distance error under 0.6 cm, against over 0.75 cm without (measured: rms 0.77° /
+    0.97°, mean +0.45 / +0.91 cm; each filter run follows its own estimate, hence the margins)."""
+    runs = [simulate_run("l-pool", s) for s in range(3)]
+    on = [_wall_errors(r) for r in runs]
+    off = [_wall_errors(r, echo_normal_bias_m=0.0, echo_shortening_m=0.0) for r in runs]
+    a_on, d_on = (np.concatenate(v) for v in zip(*on, strict=True))
+    a_off, d_off = (np.concatenate(v) for v in zip(*off, strict=True))
+    rms_on, rms_off = (math.degrees(float(np.sqrt(np.mean(a**2)))) for a in (a_on, a_off))
+    assert len(a_on) > 100 and len(a_off) > 100
+    assert rms_on < 0.9 * rms_off, (rms_on, rms_off)
+    assert abs(float(d_on.mean())) < 0.006 and float(d_off.mean()) > 0.0075, (d_on.mean(),
+                                                                              d_off.mean())
+
+
+def test_echo_range_correction_config_checked() -> None:
+    with pytest.raises(ValueError, match="echo_normal_bias_m"):
+        PipelineConfig(POOL_25X7, echo_normal_bias_m=math.nan)
+    with pytest.raises(ValueError, match="echo_shortening_m"):
+        PipelineConfig(POOL_25X7, echo_shortening_m=-0.01)
+    with pytest.raises(ValueError, match="echo_shortening_full_range_m"):
+        PipelineConfig(POOL_25X7, echo_shortening_full_range_m=0.0)
+    with pytest.raises(ValueError, match="echo_range_gate_m"):
+        PipelineConfig(POOL_25X7, echo_range_gate_m=0.0)

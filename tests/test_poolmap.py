@@ -47,6 +47,20 @@ def test_raycast_hits_the_right_walls():
     assert math.isinf(r[0]) and seg[0] == -1
 
 
+def test_raycast_with_one_origin_per_ray_matches_one_call_per_ray():
+    m = PoolMap.from_points([[0, 0], [25, 0], [25, 7], [0, 7]], [[[22, 4.5], [22, 5.5]]])
+    rng = np.random.default_rng(3)
+    origins = rng.uniform((1, 1), (24, 6), size=(50, 2))
+    bearings = rng.uniform(-math.pi, math.pi, 50)
+    r, seg, cos_inc = m.raycast(origins, bearings, 12.0)
+    for k in range(50):
+        r1, s1, c1 = m.raycast(origins[k], bearings[k : k + 1], 12.0)
+        assert (r[k], seg[k], cos_inc[k]) == (r1[0], s1[0], c1[0])
+    assert np.any(~np.isfinite(r)) and np.any(seg == 4)  # some beyond 12 m, some on the plate
+    with pytest.raises(ValueError, match="origin_m must have shape"):
+        m.raycast(origins[:3], bearings)
+
+
 def test_raycast_sees_obstacles_first():
     m = PoolMap(PoolMap.rectangle(25, 7).polygon_m, np.array([[[23, 2], [23, 4]]]))
     r, seg, _ = m.raycast((21, 3), [0.0])

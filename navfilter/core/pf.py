@@ -158,7 +158,10 @@ pool before an injection caught it (10 seeds: steady RMSE 0.174 m, 0.115 m with 
 alone; with the condition at 0.05 / 0.04 / 0.03 m/s: 0.114 / 0.112 / 0.111 m; the static run's
 NEES 2.33 / 2.20 / 2.13, so 0.03 kept a still cloud on ``field`` too often). The recovery
 statistic is always taken on ``field``, so the decision to inject does not change with the field
-in use.
+in use. Since the pipeline undoes the leading edge's incidence bias
+(:func:`sonar.lines.incidence_corrected_range_m`) the echoes' robust spread about the walls is
+0.011 m (MAD × 1.48 over 15 702 simulated echoes; 0.020 m uncorrected) and its σ_hit is 0.02 m
+(0.03 m before: the cloud had become too wide again, L-pool NEES 1.89 over 8 seeds; 2.33 at 0.02).
 
 Plausible states
 ----------------

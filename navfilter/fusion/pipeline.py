@@ -62,6 +62,12 @@ Per event (in order)
      ping's time (:class:`~navfilter.fusion.estimators.EchoPoints`), instead of or besides the
      walls (``pf_sonar``).
 
+   Before any of them (the fixes apart, which have no pose yet), every detected range the map
+   explains, i.e. within ``echo_range_gate_m`` of the ray cast from the estimated pose at its
+   ping, is freed of the leading edge's incidence bias
+   (:func:`sonar.lines.incidence_corrected_range_m`, ``echo_normal_bias_m``,
+   ``echo_shortening_m``, ``echo_shortening_full_range_m``, the incidence from that ray cast).
+
 Initialisation and re-initialisation
 ------------------------------------
 The pipeline starts at the first ATTITUDE sample. The EKF starts from a vague belief (pool centre,
@@ -146,7 +152,14 @@ from navfilter.fusion.history import History, HistoryEntry, InputAccumulator
 from sonar.errors import SonarError
 from sonar.features import Extraction, PoseFix, WallFeature
 from sonar.geometry import GRAD_PER_TURN, SonarMount, rotation, sample_ranges_m, wrap_angle
-from sonar.lines import LineConfig, detect_ping, detect_scan, extract_features, fit_line_tls
+from sonar.lines import (
+    LineConfig,
+    detect_ping,
+    detect_scan,
+    extract_features,
+    fit_line_tls,
+    incidence_corrected_range_m,
+)
 from sonar.paper import PaperConfig, paper_features, paper_points
 from sonar.ping import Ping
 from sonar.poolmap import PoolMap
@@ -214,22 +227,40 @@ class PipelineConfig:
     fix_sigma_rad: float = math.radians(2.0)
     max_incidence_rad: float = math.radians(60.0)
     min_refit_points: int = 7
-    # What the TLS covariance does not see: the echo range bias depends on the incidence (the 2°
-    # beam's near edge answers first at an oblique wall; on the simulated walls, per echo, about
-    # +1 cm at normal incidence and −2 to −5 cm at 45–60°). Its common part moves the wall:
-    # wall_sigma_m, 3 cm. Its part that varies along the wall is correlated from echo to echo, so
-    # the fit does not average it down with the number of points: it is modelled as independent
-    # normal offsets of σ wall_end_sigma_m at the wall's two ends (2 cm, a difference of 2.8 cm
-    # between the ends: a wall seen from 0 to 60° has 3–5 cm), so the angle's floor √2 σ / L falls
-    # with the wall's length L (inflate_extraction). Over 6 seeds of the 25 × 7 m lawnmower the
-    # true angle error of walls under 2 m away was 1.2° but 0.2–0.4° beyond 4 m, which one uniform
-    # floor (0.8°) could not describe. wall_sigma_rad is what is left for a long wall: 0.5°, not
-    # the 0.2° the long walls show, because right after a moving vehicle's first fix the heading
-    # is still off by degrees and at 0.3° one lawnmower seed in 20 lost itself and reset.
+    # The leading edge's range bias, +b₀ at normal incidence and −a·tan(i) beyond (the beam's near
+    # edge meets an oblique wall first), undone on the echoes the map explains within
+    # echo_range_gate_m (sonar.lines.incidence_corrected_range_m). Fitted on the simulator
+    # (15 702 echoes of 11 runs, robust least squares): b₀ 1.56 cm, a 4.46 cm, full from 2 m; a
+    # real head's depends on its beam and the detector: measure it. Zeros turn it off. The bias
+    # tilted the walls seen obliquely, most in the small L-pool: its yaw error had a mean of
+    # +0.165° (EKF) and +0.120° (PF) against σ 0.12°; corrected +0.09° / +0.04° (8 seeds each,
+    # with the floors below: steady RMSE EKF 0.066 → 0.052 m, PF 0.034 → 0.027 m).
+    echo_normal_bias_m: float = 0.0156
+    echo_shortening_m: float = 0.0446
+    echo_shortening_full_range_m: float = 2.0
+    echo_range_gate_m: float = 0.3
+    # What the TLS covariance does not see: what is left of the echo range bias after the
+    # correction above and the de-skew's error. Its common part moves the wall: wall_sigma_m,
+    # 3 cm. Its part that varies along the wall is correlated from echo to echo, so the fit does
+    # not average it down with the number of points: it is modelled as independent normal offsets
+    # of σ wall_end_sigma_m at the wall's two ends, so the angle's floor √2 σ / L falls with the
+    # wall's length L (inflate_extraction). 1 cm since the incidence correction (2 cm before,
+    # when a wall seen from 0 to 60° had 3–5 cm between its ends); steady NEES without the
+    # correction → with it at 2 cm → at 1 cm (and wall_end_rest_sigma_m 5 mm): lawnmower 2.10 →
+    # 1.94 → 2.68, L-pool 3.17 → 1.80 → 2.46 (8 seeds, then 20 at 1 cm). Over
+    # 6 seeds of the 25 × 7 m lawnmower the true angle error of walls under 2 m away was 1.2° but
+    # 0.2–0.4° beyond 4 m, which one uniform floor (0.8°) could not describe. wall_sigma_rad is
+    # what is left for a long wall: 0.5°, not the 0.2° the long walls show, because right after a
+    # moving vehicle's first fix the heading is still off by degrees and at 0.3° one lawnmower
+    # seed in 20 lost itself and reset.
     wall_sigma_m: float = 0.03
     wall_sigma_rad: float = math.radians(0.5)
     corner_sigma_m: float = 0.03
-    wall_end_sigma_m: float = 0.02
+    wall_end_sigma_m: float = 0.01
+    # The kinematic first fix's walls keep the 2 cm: its echoes are not corrected (no pose yet to
+    # take incidences from) and it is taken on the move. With 1.2 cm there the L-pool's seed 11
+    # fixed 9° off in a 14°/s turn at 14 s and was lost until a reset at 45 s.
+    fix_wall_end_sigma_m: float = 0.02
     # Those are the floors while the velocity is uncertain (σ_v ≥ floor_settled_velocity_sigma_mps):
     # measured against the truth after 30 s the walls are far better (still: d 0.016 m rms,
     # angle 0.22°; lawnmower: 0.011 m, 0.83°) and the EKF's NEES was 0.8–1.3 against its band
@@ -240,9 +271,11 @@ class PipelineConfig:
     # L-pool (up to 14.5°/s) had NEES 4.4–4.5; with whole floors until σ_v is known, no run lost.
     # 0 turns it off (constant floors). 20 seeds each (bench/navigation.py), NEES before →
     # after: static 0.90 → 2.17, lawnmower 1.34 → 2.34, L-pool 2.29 → 3.91, kidnap 0.79 → 3.92.
+    # wall_end_rest_sigma_m 7 → 5 mm with the incidence correction (20 seeds: static NEES 2.26 →
+    # 2.44, kidnap 2.10 → 2.28; the lower bound is 2.02).
     floor_settled_velocity_sigma_mps: float = 0.2
     floor_min_angle_scale: float = 0.2
-    wall_end_rest_sigma_m: float = 0.007
+    wall_end_rest_sigma_m: float = 0.005
     floor_speed_mps: float = 0.3
     floor_rate_rad_s: float = math.radians(10.0)
     # Autopilot measurements.
@@ -331,7 +364,9 @@ class PipelineConfig:
     # The likelihood that weighs a calm cloud's echoes (navfilter.core.pf, "Tracking
     # likelihood"): σ_hit (m; the simulated echoes' core spread about the walls at the true pose
     # is 0.027 m; a real sonar's may be wider: measure it) and tempering. 0: AMCL's field always.
-    pf_tracking_sigma_m: float = 0.03
+    # 2 cm since the incidence correction (3 cm before; 8 seeds, steady NEES at 3 → 2 cm: L-pool
+    # 1.89 → 2.33, lawnmower 2.33 → 2.90; kidnap back within 2 turns 20/20 at 2 cm).
+    pf_tracking_sigma_m: float = 0.02
     pf_tracking_k: float = 3.0
     # A prior pose (the run config's [initial]); None: global localization.
     initial_xy_m: tuple[float, float] | None = None
@@ -345,18 +380,21 @@ class PipelineConfig:
                     "max_yaw_rate_rad_s", "max_speed_mps", "lost_after_s", "lost_nis_per_dof",
                     "pf_fixed_sigma_m", "pf_unfixed_sigma_m", "speed_of_sound_m_s",
                     "heading_offset_sigma_rad", "initial_sigma_m", "initial_yaw_sigma_rad",
-                    "floor_speed_mps", "floor_rate_rad_s")
+                    "floor_speed_mps", "floor_rate_rad_s", "echo_shortening_full_range_m",
+                    "echo_range_gate_m")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"PipelineConfig.{name} must be positive and finite, got {v!r}")
         non_negative = ("reorder_window_s", "predict_period_s", "snapshot_period_s",
                         "output_period_s", "depth_period_s", "wall_sigma_m", "wall_sigma_rad",
-                        "corner_sigma_m", "wall_end_sigma_m", "pf_lost_quality", "pf_velocity_sigma_mps",
+                        "corner_sigma_m", "wall_end_sigma_m", "fix_wall_end_sigma_m",
+                        "pf_lost_quality", "pf_velocity_sigma_mps",
                         "pf_tracking_sigma_m",
                         "floor_settled_velocity_sigma_mps", "floor_min_angle_scale",
                         "wall_end_rest_sigma_m",
-                        "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps", "deskew_relinearise_m")
+                        "fix_sigma_m", "fix_sigma_rad", "fix_speed_mps", "deskew_relinearise_m",
+                        "echo_shortening_m")
         for name in non_negative:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -387,6 +425,9 @@ class PipelineConfig:
         if self.fix_motion not in ("rotation", "kinematic") or self.fix_iterations < 0:
             raise ValueError(f"need fix_motion 'rotation' or 'kinematic' and fix_iterations ≥ 0, "
                              f"got {self.fix_motion!r}, {self.fix_iterations!r}")
+        if not math.isfinite(self.echo_normal_bias_m):
+            raise ValueError(f"PipelineConfig.echo_normal_bias_m must be finite, got "
+                             f"{self.echo_normal_bias_m!r}")
         if self.time_jump_accept < 1:
             raise ValueError(f"time_jump_accept must be ≥ 1, got {self.time_jump_accept!r}")
         if not (math.isfinite(self.pf_tracking_k) and self.pf_tracking_k >= 1):
@@ -1271,7 +1312,7 @@ class NavigationPipeline:
         _, gbs = self._refit_walls(ext, echoes, 0.5 * dt_s[idx] ** 2, hyp.yaw_rad, count=False)
         ex = inflate_extraction(stamp_extraction(dataclasses.replace(ext, walls=walls, corners=()),
                                                  t_ref), c.wall_sigma_m, c.wall_sigma_rad,
-                                c.corner_sigma_m, c.wall_end_sigma_m)
+                                c.corner_sigma_m, c.fix_wall_end_sigma_m)
         v0 = deskew_velocity(deskew, dt_s, hyp.yaw_rad)
         sb2 = c.init.accel_bias_sigma_mps2**2
         out: list[Measurement] = []
@@ -1342,7 +1383,6 @@ class NavigationPipeline:
         if not math.isfinite(r):
             return []
         bearing = float(c.mount.bearing_rad(p.angle_grad))
-        pb = c.mount.points_body_m(bearing, r)
         lm = self._landmarks
         cos_max = math.cos(c.max_incidence_rad)
         made: list[Measurement] = []
@@ -1365,6 +1405,12 @@ class NavigationPipeline:
                 return []
             i = self._face_of(j, u)  # an obstacle's face looking at the head
             w = lm.walls[i]
+            r_m = r
+            if abs(float(rr[0]) - r) <= c.echo_range_gate_m:
+                r_m = float(incidence_corrected_range_m(
+                    np.array([r]), cos_inc[:1], c.echo_normal_bias_m, c.echo_shortening_m,
+                    c.echo_shortening_full_range_m)[0])
+            pb = c.mount.points_body_m(bearing, r_m)
             var = (c.echo_sigma_m * float(cos_inc[0])) ** 2 + c.lines.min_sigma_m**2
             m = Measurement(t, np.zeros(1), np.array([[var]]),
                             EchoOnWall(w.normal_rad, w.distance_m, pb), lm.wall_ids[i],
@@ -1504,11 +1550,14 @@ class NavigationPipeline:
         sector (it replaces the recorded extraction; dropped walls are not counted twice)."""
         c = self.config
         det = detect_scan(scan, c.lines, c.speed_of_sound_m_s)
-        r = det.range_m
         with np.errstate(invalid="ignore"):
-            idx = np.flatnonzero(np.isfinite(r) & (r > 0))
-        echoes = scan.points_body_m(idx, r[idx], c.mount, deskew)
-        yaw_ref = float(self._track.at(t_ref)[0, 2])
+            idx = np.flatnonzero(np.isfinite(det.range_m) & (det.range_m > 0))
+        pose_ref = self._track.at(t_ref)[0]
+        r = self._unbiased_ranges(scan, idx, det.range_m[idx], deskew, pose_ref)
+        det = dataclasses.replace(det, range_m=det.range_m.copy())
+        det.range_m[idx] = r
+        echoes = scan.points_body_m(idx, r, c.mount, deskew)
+        yaw_ref = float(pose_ref[2])
         dt_pings = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
         none = _Sensitivity(np.zeros(2), ())
         if self.is_pf and c.pf_sonar == "echoes":
@@ -1530,6 +1579,28 @@ class NavigationPipeline:
             self.extractions.pop()
         self.extractions.append((t_ref, ext))
         return ext, echoes, sens
+
+    def _unbiased_ranges(self, scan: Scan, idx: NDArray[np.intp], range_m: NDArray[np.float64],
+                         deskew: NDArray[np.float64], pose_ref: NDArray[np.float64]
+                         ) -> NDArray[np.float64]:
+        """The echo ranges of pings ``idx`` freed of their incidence bias where the map explains
+        them (module docstring); each ray is cast from the head at its ping's de-skewed pose,
+        ``t_ref + R(ψ_ref) d_xy``, heading ``ψ_ref + dψ`` (map frame)."""
+        c = self.config
+        if not (c.echo_normal_bias_m or c.echo_shortening_m) or not len(idx):
+            return range_m
+        d = deskew[idx]
+        xy = pose_ref[:2] + d[:, :2] @ rotation(float(pose_ref[2])).T
+        yaw = pose_ref[2] + d[:, 2]
+        head = xy + np.stack([np.cos(yaw), np.sin(yaw)], axis=-1) * c.mount.xy_m[0] \
+            + np.stack([-np.sin(yaw), np.cos(yaw)], axis=-1) * c.mount.xy_m[1]
+        rr, seg, cos_inc = c.pool.raycast(head, yaw + scan.bearings_rad(c.mount)[idx],
+                                          float(np.max(range_m)) + c.echo_range_gate_m)
+        ok = (seg >= 0) & (np.abs(rr - range_m) <= c.echo_range_gate_m)
+        out = range_m.copy()
+        out[ok] = incidence_corrected_range_m(range_m[ok], cos_inc[ok], c.echo_normal_bias_m,
+                                              c.echo_shortening_m, c.echo_shortening_full_range_m)
+        return out
 
     def _floors(self, scan: Scan, deskew: NDArray[np.float64]
                 ) -> tuple[float, float, float, float]:
