@@ -10,6 +10,7 @@ import pytest
 from navfilter.core.kernels import (
     ekf_accept,
     ekf_update,
+    gaussian_log_density,
     mean_pose,
     perturb,
     propagate_cloud,
@@ -29,10 +30,14 @@ def _reference_mean_cov(x: np.ndarray, w: np.ndarray, angular: np.ndarray
     return mean, (e * w[:, None]).T @ e
 
 
-def test_weighted_mean_cov_matches_numpy_across_the_angle_cut() -> None:
+@pytest.mark.parametrize("yaw_sigma", [0.05, 0.2, 2.0])
+def test_weighted_mean_cov_matches_numpy_across_the_angle_cut(yaw_sigma: float) -> None:
+    """A yaw cloud across ±π: narrow (every angle within 45° of the first: the series path),
+    wider (libm), spread over the circle."""
     rng = np.random.default_rng(1)
     x = rng.normal(0.0, 0.3, (3000, 9)) + np.arange(9)
-    x[:, 2] = wrap_angle(math.pi + rng.normal(0.0, 0.2, 3000))  # a yaw cloud across ±π
+    x[:, 2] = wrap_angle(math.pi + rng.normal(0.0, yaw_sigma, 3000))
+    x[0, 2] = wrap_angle(math.pi + 0.5 * yaw_sigma)  # the series' reference, inside the cloud
     w = rng.random(3000)
     w /= w.sum()
     angular = np.zeros(9, dtype=bool)
@@ -42,8 +47,24 @@ def test_weighted_mean_cov_matches_numpy_across_the_angle_cut() -> None:
     np.testing.assert_allclose(wrap_angle(mean - ref_mean), 0.0, atol=1e-12)
     np.testing.assert_allclose(cov, ref_cov, rtol=1e-10, atol=1e-15)
     assert np.array_equal(cov, cov.T)
-    assert cov[2, 2] == pytest.approx(0.04, rel=0.1)  # the wrapped spread, not 2π's
+    if yaw_sigma < 1.0:
+        assert cov[2, 2] == pytest.approx(yaw_sigma**2, rel=0.1)  # the wrapped spread, not 2π's
     np.testing.assert_allclose(mean_pose(x, w), mean[:3], atol=1e-12)
+
+
+def test_gaussian_log_density_matches_numpy_across_the_angle_cut() -> None:
+    rng = np.random.default_rng(4)
+    x = rng.normal(0.0, 0.3, (2000, 9))
+    x[:, 2] = wrap_angle(math.pi + rng.normal(0.0, 0.2, 2000))
+    mean = np.r_[0.1, -0.2, -math.pi + 0.05, 0, 0, 3.1, 0, 0, 0]
+    A = rng.normal(0.0, 1.0, (9, 9))
+    icov = A @ A.T + np.eye(9)
+    angular = np.zeros(9, dtype=bool)
+    angular[ANG] = True
+    e = x - mean
+    e[:, angular] = wrap_angle(e[:, angular])
+    ref = -0.5 * np.einsum("ij,jk,ik->i", e, icov, e)
+    np.testing.assert_allclose(gaussian_log_density(x, mean, icov, angular), ref, rtol=1e-12)
 
 
 def test_perturb_draws_the_asked_covariance_and_wraps() -> None:

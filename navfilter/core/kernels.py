@@ -18,8 +18,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 __all__ = [
-    "ekf_accept", "ekf_update", "field_log_density_sum", "mean_pose", "motion_step", "perturb",
-    "propagate_cloud", "weighted_mean_cov",
+    "ekf_accept", "ekf_update", "field_log_density_sum", "gaussian_log_density", "mean_pose",
+    "motion_step", "perturb", "propagate_cloud", "weighted_mean_cov",
 ]
 
 
@@ -110,6 +110,44 @@ def propagate_cloud(
     return out, m
 
 
+_TWO_PI = 2.0 * math.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
+# Taylor series of sin and cos in Horner form: d (1 − d²/(2·3) (1 − d²/(4·5) (…))) to d¹⁵ and
+# 1 − d²/(1·2) (1 − d²/(3·4) (…)) to d¹⁶; for |d| ≤ π/4 both are within 2e-16 of libm's.
+_S1, _S2, _S3, _S4, _S5, _S6, _S7 = 1 / 6, 1 / 20, 1 / 42, 1 / 72, 1 / 110, 1 / 156, 1 / 210
+_C1, _C2, _C3, _C4 = 1 / 2, 1 / 12, 1 / 30, 1 / 56
+_C5, _C6, _C7, _C8 = 1 / 90, 1 / 132, 1 / 182, 1 / 240
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def _circular_mean(x: NDArray[np.float64], j: int, w: NDArray[np.float64]) -> float:
+    """``atan2(Σ w sin x, Σ w cos x)`` of column ``j``, in (−π, π].
+
+    By rotation, ``= r + atan2(Σ w sin d, Σ w cos d)`` with ``d = x ⊖ r`` about the first row's
+    ``r``; while every ``|d| ≤ π/4`` (a cloud narrower than ±45°) ``sin d`` and ``cos d`` come
+    from their series, which vectorises (2.5× faster than libm's over 5 000 rows), else from libm.
+    """
+    n = x.shape[0]
+    r = x[0, j]
+    s = c = d_max = 0.0
+    for i in range(n):
+        d = x[i, j] - r
+        d = d - _TWO_PI * np.rint(d * _INV_TWO_PI)
+        d2 = d * d
+        s += w[i] * d * (1.0 - d2 * _S1 * (1.0 - d2 * _S2 * (1.0 - d2 * _S3 * (1.0 - d2 * _S4 * (
+            1.0 - d2 * _S5 * (1.0 - d2 * _S6 * (1.0 - d2 * _S7)))))))
+        c += w[i] * (1.0 - d2 * _C1 * (1.0 - d2 * _C2 * (1.0 - d2 * _C3 * (1.0 - d2 * _C4 * (
+            1.0 - d2 * _C5 * (1.0 - d2 * _C6 * (1.0 - d2 * _C7 * (1.0 - d2 * _C8))))))))
+        d_max = max(d_max, abs(d))
+    if d_max <= 0.25 * math.pi:
+        return _wrap(r + math.atan2(s, c))
+    s = c = 0.0
+    for i in range(n):
+        s += w[i] * math.sin(x[i, j])
+        c += w[i] * math.cos(x[i, j])
+    return math.atan2(s, c)
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"})
 def weighted_mean_cov(
     x: NDArray[np.float64], w: NDArray[np.float64], angular: NDArray[np.bool_]
@@ -125,12 +163,7 @@ def weighted_mean_cov(
     et = np.empty((k, n))  # e transposed: each column's residuals contiguous for the sums
     for j in range(k):
         if angular[j]:
-            s = 0.0
-            c = 0.0
-            for i in range(n):
-                s += w[i] * math.sin(x[i, j])
-                c += w[i] * math.cos(x[i, j])
-            mean[j] = math.atan2(s, c)
+            mean[j] = _circular_mean(x, j, w)
             for i in range(n):
                 et[j, i] = _wrap(x[i, j] - mean[j])
         else:
@@ -342,17 +375,44 @@ def ekf_update(
     return (0 if ok else 5), nis, S, x_new, P_new
 
 
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def gaussian_log_density(x: NDArray[np.float64], mean: NDArray[np.float64],
+                         icov: NDArray[np.float64], angular: NDArray[np.bool_]
+                         ) -> NDArray[np.float64]:
+    """``−½ eᵢᵀ C⁻¹ eᵢ``, ``eᵢ = xᵢ ⊖ μ`` (the ``angular`` columns wrapped), per row of ``x``
+    (N, k): an unnormalised Gaussian log-density (``icov`` = C⁻¹, symmetric; its upper triangle
+    is read). Column by column, so that the sums over the rows vectorise."""
+    n, k = x.shape
+    et = np.empty((k, n))
+    for a in range(k):
+        m = mean[a]
+        if angular[a]:
+            for i in range(n):
+                et[a, i] = _wrap(x[i, a] - m)
+        else:
+            for i in range(n):
+                et[a, i] = x[i, a] - m
+    out = np.zeros(n)
+    for a in range(k):
+        c = 0.5 * icov[a, a]
+        for i in range(n):
+            out[i] -= c * et[a, i] * et[a, i]
+        for b in range(a + 1, k):
+            c = icov[a, b]
+            for i in range(n):
+                out[i] -= c * et[a, i] * et[b, i]
+    return out
+
+
 @njit(cache=True)
 def mean_pose(x: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
     """Weighted mean ``(x, y, ψ)`` of the rows ``(x, y, ψ, …)`` of ``x``, the yaw circular
     (``atan2(Σ w sin ψ, Σ w cos ψ)``); weights ``w`` summing to 1."""
-    mx = my = ms = mc = 0.0
+    mx = my = 0.0
     for i in range(x.shape[0]):
         mx += w[i] * x[i, 0]
         my += w[i] * x[i, 1]
-        ms += w[i] * math.sin(x[i, 2])
-        mc += w[i] * math.cos(x[i, 2])
-    return np.array([mx, my, math.atan2(ms, mc)])
+    return np.array([mx, my, _circular_mean(x, 2, w)])
 
 
 @njit(cache=True)

@@ -15,11 +15,17 @@ with process noise from the model's ``Q`` (the model's noise does not depend on 
 
     x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(u, Δt)   (block Cholesky)
 
-The noise is drawn when the cloud next meets a measurement (or hands out its particles), for
+The noise is drawn when the cloud next meets the echoes (or hands out its particles), for
 the whole span ``T`` since the last draw at once, ``L Lᵀ = Q(T)``: ``Q`` integrates white noise
 over any step, so this is the same model to first order in the heading's noise, and a predict
-costs no normals. Until then the belief adds ``Q(T)`` to the cloud's covariance. (A model whose
-``Q`` depends on the state draws at every predict, ``Q`` at the weighted mean.)
+costs no normals. Until then the belief adds ``Q(T)`` to the cloud's covariance, and a
+measurement with a model (the compass at 1 Hz, walls) marginalises it instead of drawing it:
+``R + H Q(T) Hᵀ``, ``H`` at the heaviest particle. What that leaves out is the measurement's
+hold on the noise itself, which the next draw takes from its prior: the posterior variance comes
+out wider by ``q (2c + q) / (c + q + r)`` (``c`` the cloud's, ``q = H Q Hᵀ``, ``r`` the
+measurement's); for the compass between two sectors' draws (0.25 s on average: ``q`` ≈ 2e-6 rad²,
+``c`` ≈ 3e-6, ``r`` 7.6e-5) 4 % in variance. (A model whose ``Q`` depends on the state draws at
+every predict, ``Q`` at the weighted mean.)
 
 Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
 refused and counted (``time_backwards`` / ``zero_dt``), a non-finite or absurd input too
@@ -208,12 +214,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from navfilter.core.kernels import mean_pose, perturb, weighted_mean_cov
+from navfilter.core.kernels import gaussian_log_density, mean_pose, perturb, weighted_mean_cov
 from navfilter.core.likelihood import LikelihoodField
 from navfilter.core.measurement import DepthGauge, Measurement, MeasurementModel, UpdateReport
 from navfilter.core.motion import ImuDrivenPlanar, MotionInput
 from navfilter.core.state import ANGULAR_STATES, DIM, Belief, State, wrap_state
-from sonar.geometry import wrap_angle
 from sonar.poolmap import PoolMap
 
 __all__ = ["ParticleEstimator", "ParticleSnapshot", "systematic_indices", "systematic_resample"]
@@ -948,12 +953,16 @@ class ParticleEstimator:
             y = z - self._x[0, State.Z]
             S = R + self._depth_var
         else:
-            self._diffuse()
             w = np.exp(self._logw)
             zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
             ang = np.asarray(model.angular, dtype=bool)
             z_bar, C = weighted_mean_cov(np.ascontiguousarray(zp), w, ang)
             y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
+            if self._undrawn[0] > 0.0:
+                # The process noise not yet drawn is marginalised, not drawn: every particle's
+                # likelihood is N(z; h(x_i), R + H Q_u Hᵀ) (module docstring, "Process noise").
+                H = np.asarray(model.jacobian(self._x[int(np.argmax(self._logw))]))
+                R = R + H @ self._undrawn_q() @ H.T
             S = C + R
         S = 0.5 * (S + S.T)
         try:
@@ -1240,12 +1249,9 @@ class ParticleEstimator:
         prop = perturb(x, self.rng.standard_normal(x.shape), L, _ANG_IDX)
         mean, icov = prior
 
-        def log_prior(z: NDArray[np.float64]) -> NDArray[np.float64]:
-            e = z - mean
-            e[:, _ANG] = wrap_angle(e[:, _ANG])
-            return np.asarray(-0.5 * np.sum(_matmul_rows(e, icov) * e, axis=1))
-
-        log_a = beta * (np.asarray(evaluate(prop)) - ll[idx]) + log_prior(prop) - log_prior(x)
+        log_a = (beta * (np.asarray(evaluate(prop)) - ll[idx])
+                 + gaussian_log_density(prop, mean, icov, _ANG)
+                 - gaussian_log_density(x, mean, icov, _ANG))
         accept = np.log(self.rng.random(n)) < np.where(np.isnan(log_a), -np.inf, log_a)
         x[accept] = prop[accept]
         self._x = x

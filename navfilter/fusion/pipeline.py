@@ -1054,9 +1054,8 @@ class NavigationPipeline:
         if not self.is_pf:
             return
         est = self.estimator
-        x, w = est.particles, est.weights
-        b = math.atan2(float(w @ np.sin(x[:, State.HDG_OFF])),
-                       float(w @ np.cos(x[:, State.HDG_OFF])))
+        # The belief's circular mean: reading the particles would draw their process noise.
+        b = float(est.belief.x[State.HDG_OFF])
         c = self.config
         est.set_heading_prior(float(wrap_angle(att.yaw_rad - c.map_heading_rad - b)),
                               math.hypot(c.compass_sigma_rad, c.heading_offset_sigma_rad))
