@@ -23,9 +23,10 @@ measurement with a model (the compass at 1 Hz, walls) marginalises it instead of
 ``R + H Q(T) Hᵀ``, ``H`` at the heaviest particle. What that leaves out is the measurement's
 hold on the noise itself, which the next draw takes from its prior: the posterior variance comes
 out wider by ``q (2c + q) / (c + q + r)`` (``c`` the cloud's, ``q = H Q Hᵀ``, ``r`` the
-measurement's); for the compass between two sectors' draws (0.25 s on average: ``q`` ≈ 2e-6 rad²,
-``c`` ≈ 3e-6, ``r`` 7.6e-5) 4 % in variance. (A model whose ``Q`` depends on the state draws at
-every predict, ``Q`` at the weighted mean.)
+measurement's); for the compass between two sectors' draws, e.g. ``q`` 2e-6 rad² (0.25 s of
+the simulated gyro's noise), ``c`` 3e-6 (a cloud's 0.1°), ``r`` 7.6e-5 (0.5°): 4 % in
+variance. (A model whose ``Q`` depends on the state draws at every predict, ``Q`` at the
+weighted mean.)
 
 Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
 refused and counted (``time_backwards`` / ``zero_dt``), a non-finite or absurd input too
@@ -960,7 +961,7 @@ class ParticleEstimator:
             y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
             if self._undrawn[0] > 0.0:
                 # The process noise not yet drawn is marginalised, not drawn: every particle's
-                # likelihood is N(z; h(x_i), R + H Q_u Hᵀ) (module docstring, "Process noise").
+                # likelihood is N(z; h(x_i), R + H Q_u Hᵀ) (module docstring, "Predict").
                 H = np.asarray(model.jacobian(self._x[int(np.argmax(self._logw))]))
                 R = R + H @ self._undrawn_q() @ H.T
             S = C + R

@@ -192,9 +192,11 @@ class PipelineConfig:
     extractor settings; sectors and de-skew (``sector_grad``, ``deskew_reference``,
     ``max_incidence_rad``, ``min_refit_points``, the noise floors ``wall_sigma_m``,
     ``wall_sigma_rad``, ``corner_sigma_m`` and the along-wall floor ``wall_end_sigma_m`` added to
-    the extractor's covariances); single-shot fixes
-    (``fix_window_grad`` of pings, at least ``fix_min_grad``, covariance floors ``fix_sigma_m``,
-    ``fix_sigma_rad`` and, before the first fix, the blur of a vehicle moving up to
+    the extractor's covariances, the detected ranges' incidence correction
+    ``echo_normal_bias_m``, ``echo_shortening_m``, ``echo_shortening_full_range_m`` and
+    ``echo_range_gate_m``); single-shot fixes (``fix_window_grad`` of pings, at least
+    ``fix_min_grad``, covariance floors ``fix_sigma_m``, ``fix_sigma_rad``,
+    ``fix_wall_end_sigma_m`` and, before the first fix, the blur of a vehicle moving up to
     ``fix_speed_mps`` during the window); the autopilot measurements (periods, ``σ``,
     ``heading_offset_sigma_rad`` the prior on the compass offset); time handling (reorder window,
     history and pose-track lengths, input hold and ``input_midpoint``, predict/snapshot/output
@@ -1553,8 +1555,9 @@ class NavigationPipeline:
             idx = np.flatnonzero(np.isfinite(det.range_m) & (det.range_m > 0))
         pose_ref = self._track.at(t_ref)[0]
         r = self._unbiased_ranges(scan, idx, det.range_m[idx], deskew, pose_ref)
-        det = dataclasses.replace(det, range_m=det.range_m.copy())
-        det.range_m[idx] = r
+        all_r = det.range_m.copy()
+        all_r[idx] = r
+        det = dataclasses.replace(det, range_m=all_r)
         echoes = scan.points_body_m(idx, r, c.mount, deskew)
         yaw_ref = float(pose_ref[2])
         dt_pings = (scan.t_ns - t_ref).astype(np.float64) * 1e-9
@@ -1591,8 +1594,9 @@ class NavigationPipeline:
         d = deskew[idx]
         xy = pose_ref[:2] + d[:, :2] @ rotation(float(pose_ref[2])).T
         yaw = pose_ref[2] + d[:, 2]
-        head = xy + np.stack([np.cos(yaw), np.sin(yaw)], axis=-1) * c.mount.xy_m[0] \
-            + np.stack([-np.sin(yaw), np.cos(yaw)], axis=-1) * c.mount.xy_m[1]
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        mx, my = c.mount.xy_m
+        head = xy + np.stack([cy * mx - sy * my, sy * mx + cy * my], axis=-1)
         rr, seg, cos_inc = c.pool.raycast(head, yaw + scan.bearings_rad(c.mount)[idx],
                                           float(np.max(range_m)) + c.echo_range_gate_m)
         ok = (seg >= 0) & (np.abs(rr - range_m) <= c.echo_range_gate_m)
