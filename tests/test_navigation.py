@@ -439,3 +439,35 @@ def test_echo_range_correction_config_checked() -> None:
         PipelineConfig(POOL_25X7, echo_shortening_full_range_m=0.0)
     with pytest.raises(ValueError, match="echo_range_gate_m"):
         PipelineConfig(POOL_25X7, echo_range_gate_m=0.0)
+
+
+def test_a_lost_particle_filter_restarts_its_velocity_and_bias_from_the_priors() -> None:
+    """A cloud that runs off (here made to: every particle at +2 m/s with a −0.09 m/s² bias on
+    the still vehicle, at 20 s) is, once lost (it leaves the pool), re-initialised globally
+    with the velocity and the accelerometer bias from the priors, as at the start, not with the
+    values that lost it (kept, they ran kidnap seed 1 off again through four resets). Measured:
+    lost at 38.4 s, |vx| ≤ 0.15 m/s and |b_ax| ≤ 0.011 m/s² over the 2 s after the reset, where
+    the lost cloud had 3 m/s. (This cloud did not relocate within the 20 s left: it ran off again
+    from 48 s; kidnap seed 1 relocated at 31.8 s.)"""
+    run = static_run(0, 60.0)
+    pl = make("pf", run)
+    events = list(run.events)
+    split = next(i for i, ev in enumerate(events) if ev.t_ns >= 20 * NS)
+    for ev in events[:split]:
+        pl.step(ev)
+    est = pl.estimator
+    x = est.particles
+    x[:, State.VX], x[:, State.BAX] = 2.0, -0.09
+    est.set_particles(x, est.log_weights)
+    out: list = []
+    reset_ns = None
+    for ev in events[split:]:
+        out += pl.step(ev)
+        if reset_ns is None and pl.counters.resets:
+            reset_ns = ev.t_ns
+    assert reset_ns is not None
+    before = [o for o in out if reset_ns - 2 * NS <= o.t_ns < reset_ns]
+    after = [o for o in out if reset_ns < o.t_ns <= reset_ns + 2 * NS]
+    assert before and min(o.belief.x[State.VX] for o in before) > 1.5
+    assert after and all(abs(o.belief.x[State.VX]) < 0.2 and abs(o.belief.x[State.BAX]) < 0.03
+                         for o in after)

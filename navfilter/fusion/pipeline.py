@@ -1743,11 +1743,18 @@ class NavigationPipeline:
             if att is not None:
                 c = self.config
                 b = self.adapter.belief()
+                # Velocity and accelerometer bias from the priors again, as at the start: a lost
+                # cloud's are what lost it as often as not (kidnap seed 1 ran off at 2 m/s on a
+                # −0.09 m/s² bias before the kidnap and kept both through four resets). The
+                # compass offset and the depth are kept.
+                prior = self._vague_belief_at(self.adapter.t_ns, att.yaw_rad)
+                x, P = np.array(prior.x), np.array(prior.P)
+                x[State.Z], P[State.Z, State.Z] = b.x[State.Z], b.P[State.Z, State.Z]
                 self.estimator.global_init(
                     c.pool, att.yaw_rad, c.compass_sigma_rad, map_heading_rad=c.map_heading_rad,
                     heading_offset_rad=float(b.x[State.HDG_OFF]),
                     heading_offset_sigma_rad=c.heading_offset_sigma_rad,
-                    others=self._pf_others(b), t_ns=self.adapter.t_ns)
+                    others=self._pf_others(Belief(b.t_ns, x, P)), t_ns=self.adapter.t_ns)
                 self.counters.resets += 1
                 self._converged = False
                 self._fixed = False
