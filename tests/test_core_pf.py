@@ -523,11 +523,6 @@ class _PositionX(ModelBase):
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., State.X][..., None]
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        H = np.zeros((1, DIM))
-        H[0, State.X] = 1.0
-        return H
-
 
 @pytest.mark.parametrize("r", [0.1, 0.003])
 def test_linear_update_matches_the_kalman_update(r: float) -> None:
@@ -744,11 +739,9 @@ def test_propagate_and_mean_pose_agree_with_predict_and_belief() -> None:
 
 def test_undrawn_process_noise_is_in_the_belief_and_drawn_before_a_measurement() -> None:
     """Predicts propagate the cloud and defer its process noise: the belief carries it as
-    ``Q(Δt)`` of the whole span; a model's update marginalises it (the innovation's variance is
-    the belief's plus R, the noise stays undrawn), and the cloud draws it (one ``N(0, Q(Δt))``)
-    when it hands out its particles (or meets the echoes). Its covariance then matches the
-    belief's (sampling error of 20 000 particles), and both are the cloud's own plus what the
-    EKF's model predicts for the span."""
+    ``Q(Δt)`` of the whole span, and the cloud draws it (one ``N(0, Q(Δt))``) before it meets a
+    measurement. Its covariance then matches the belief's (sampling error of 20 000 particles),
+    and both are the cloud's own plus what the EKF's model predicts for the span."""
     noise = ImuMotionNoise(accel_sigma_mps2=0.3, gyro_sigma_rad_s=0.01)  # large, to be seen
     motion = ImuDrivenPlanar(noise)
     # A start tighter than the 1 s of noise to come, so that the noise dominates the figures.
@@ -766,15 +759,11 @@ def test_undrawn_process_noise_is_in_the_belief_and_drawn_before_a_measurement()
     for i, j in [(0, 0), (0, 3), (3, 3), (2, 2), (1, 4)]:
         assert q[i, j] > 0.5 * expected[i, j]  # the noise is most of it
         assert P[i, j] == pytest.approx(expected[i, j], rel=0.05), (i, j)
-    r2 = 1e6  # uninformative: the cloud as it was
-    z = pf.belief.x[State.X] + 1e3
-    rep = pf.update(Measurement(10**9, np.array([z]), np.array([[r2]]), _PositionX(), "x",
-                                math.inf))
-    assert rep.accepted and rep.S[0, 0] == pytest.approx(P[0, 0] + r2, rel=1e-9)
-    assert pf.snapshot().undrawn_noise_s[0] == pytest.approx(1.0)  # still not drawn
-    x = pf.particles  # handing them out draws the noise
-    assert pf.snapshot().undrawn_noise_s == (0.0, 0.0)
-    drawn = np.cov(x.T, aweights=pf.weights)
+    assert pf.snapshot().undrawn_noise_s[0] == pytest.approx(1.0)
+    assert pf.update(Measurement(10**9, np.array([0.0]), np.array([[1e6]]), _PositionX(), "x",
+                                 math.inf)).accepted  # uninformative: the cloud as it was
+    assert pf.snapshot().undrawn_noise_s == (0.0, 0.0)  # drawn
+    drawn = pf.belief.P
     for i, j in [(0, 0), (0, 3), (3, 3), (2, 2), (1, 4)]:
         assert drawn[i, j] == pytest.approx(P[i, j], rel=0.05), (i, j)
     assert pf.ess > 0.99 * 20000

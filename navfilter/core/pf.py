@@ -15,18 +15,15 @@ with process noise from the model's ``Q`` (the model's noise does not depend on 
 
     x_i ← f(x_i, u, Δt) + L ε_i,     ε_i ~ N(0, I),  L Lᵀ = Q(u, Δt)   (block Cholesky)
 
-The noise is drawn when the cloud next meets the echoes (or hands out its particles), for
+The noise is drawn when the cloud next meets a measurement (or hands out its particles), for
 the whole span ``T`` since the last draw at once, ``L Lᵀ = Q(T)``: ``Q`` integrates white noise
 over any step, so this is the same model to first order in the heading's noise, and a predict
-costs no normals. Until then the belief adds ``Q(T)`` to the cloud's covariance, and a
-measurement with a model (the compass at 1 Hz, walls) marginalises it instead of drawing it:
-``R + H Q(T) Hᵀ``, ``H`` at the heaviest particle. What that leaves out is the measurement's
-hold on the noise itself, which the next draw takes from its prior: the posterior variance comes
-out wider by ``q (2c + q) / (c + q + r)`` (``c`` the cloud's, ``q = H Q Hᵀ``, ``r`` the
-measurement's); for the compass between two sectors' draws, e.g. ``q`` 2e-6 rad² (0.25 s of
-the simulated gyro's noise), ``c`` 3e-6 (a cloud's 0.1°), ``r`` 7.6e-5 (0.5°): 4 % in
-variance. (A model whose ``Q`` depends on the state draws at every predict, ``Q`` at the
-weighted mean.)
+costs no normals. Until then the belief adds ``Q(T)`` to the cloud's covariance. (A model whose
+``Q`` depends on the state draws at every predict, ``Q`` at the weighted mean.) Tried and
+dropped: marginalising the undrawn noise in a model's update (``R + H Q(T) Hᵀ``, so that the
+compass at 1 Hz draws nothing: 118 draws fewer per 120 s lawnmower run) made the yaw
+over-confident, seeds 20–39: kidnap yaw (e/σ)² 0.95 → 1.67, NEES 2.79 → 3.58; static NEES
+2.66 → 5.03.
 
 Refusals mirror :class:`navfilter.core.ekf.EkfEstimator`: a time not after the current one is
 refused and counted (``time_backwards`` / ``zero_dt``), a non-finite or absurd input too
@@ -954,16 +951,12 @@ class ParticleEstimator:
             y = z - self._x[0, State.Z]
             S = R + self._depth_var
         else:
+            self._diffuse()
             w = np.exp(self._logw)
             zp = np.asarray(model.h(self._x), dtype=np.float64).reshape(len(self._x), k)
             ang = np.asarray(model.angular, dtype=bool)
             z_bar, C = weighted_mean_cov(np.ascontiguousarray(zp), w, ang)
             y = np.asarray(model.residual(z, z_bar), dtype=np.float64)
-            if self._undrawn[0] > 0.0:
-                # The process noise not yet drawn is marginalised, not drawn: every particle's
-                # likelihood is N(z; h(x_i), R + H Q_u Hᵀ) (module docstring, "Predict").
-                H = np.asarray(model.jacobian(self._x[int(np.argmax(self._logw))]))
-                R = R + H @ self._undrawn_q() @ H.T
             S = C + R
         S = 0.5 * (S + S.T)
         try:
