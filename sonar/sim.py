@@ -636,12 +636,9 @@ class SonarSimulator:
         beam = yaw + self.mount.bearing_rad(angles)  # map bearing of every beam (n,)
         sub_bear = beam[:, None] + self.sub_offsets_rad[None, :]  # (n, n_sub)
 
-        # Primary rays: the pool's own ray cast, one call per ping (its own head position).
-        t1 = np.empty((n, n_sub))
-        seg1 = np.empty((n, n_sub), dtype=np.int64)
-        cos1 = np.empty((n, n_sub))
-        for i in range(n):
-            t1[i], seg1[i], cos1[i] = self.pool.raycast(head_xy[i], sub_bear[i])
+        # Primary rays: the pool's own ray cast, each from its ping's head position.
+        t1, seg1, cos1 = self.pool.raycast(np.repeat(head_xy, n_sub, axis=0), sub_bear.ravel())
+        t1, seg1, cos1 = t1.reshape(n, n_sub), seg1.reshape(n, n_sub), cos1.reshape(n, n_sub)
         w = np.broadcast_to(self.sub_weights, (n, n_sub))
         pidx = np.broadcast_to(np.arange(n)[:, None], (n, n_sub))
 

@@ -148,6 +148,24 @@ def _circular_mean(x: NDArray[np.float64], j: int, w: NDArray[np.float64]) -> fl
     return math.atan2(s, c)
 
 
+@njit(cache=True)
+def _residuals_t(x: NDArray[np.float64], mean: NDArray[np.float64],
+                 angular: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """``eᵀ`` (k, N), ``e_i = x_i ⊖ μ`` (the ``angular`` columns wrapped): transposed, so that
+    each column's residuals are contiguous for the sums over the rows."""
+    n, k = x.shape
+    et = np.empty((k, n))
+    for a in range(k):
+        m = mean[a]
+        if angular[a]:
+            for i in range(n):
+                et[a, i] = _wrap(x[i, a] - m)
+        else:
+            for i in range(n):
+                et[a, i] = x[i, a] - m
+    return et
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"})
 def weighted_mean_cov(
     x: NDArray[np.float64], w: NDArray[np.float64], angular: NDArray[np.bool_]
@@ -160,19 +178,15 @@ def weighted_mean_cov(
     rounding only."""
     n, k = x.shape
     mean = np.zeros(k)
-    et = np.empty((k, n))  # e transposed: each column's residuals contiguous for the sums
     for j in range(k):
         if angular[j]:
             mean[j] = _circular_mean(x, j, w)
-            for i in range(n):
-                et[j, i] = _wrap(x[i, j] - mean[j])
         else:
             m = 0.0
             for i in range(n):
                 m += w[i] * x[i, j]
             mean[j] = m
-            for i in range(n):
-                et[j, i] = x[i, j] - m
+    et = _residuals_t(x, mean, angular)
     cov = np.empty((k, k))
     we = np.empty(n)
     for a in range(k):
@@ -383,15 +397,7 @@ def gaussian_log_density(x: NDArray[np.float64], mean: NDArray[np.float64],
     (N, k): an unnormalised Gaussian log-density (``icov`` = C⁻¹, symmetric; its upper triangle
     is read). Column by column, so that the sums over the rows vectorise."""
     n, k = x.shape
-    et = np.empty((k, n))
-    for a in range(k):
-        m = mean[a]
-        if angular[a]:
-            for i in range(n):
-                et[a, i] = _wrap(x[i, a] - m)
-        else:
-            for i in range(n):
-                et[a, i] = x[i, a] - m
+    et = _residuals_t(x, mean, angular)
     out = np.zeros(n)
     for a in range(k):
         c = 0.5 * icov[a, a]

@@ -1406,11 +1406,7 @@ class NavigationPipeline:
                 return []
             i = self._face_of(j, u)  # an obstacle's face looking at the head
             w = lm.walls[i]
-            r_m = r
-            if abs(float(rr[0]) - r) <= c.echo_range_gate_m:
-                r_m = float(incidence_corrected_range_m(
-                    np.array([r]), cos_inc[:1], c.echo_normal_bias_m, c.echo_shortening_m,
-                    c.echo_shortening_full_range_m)[0])
+            r_m = float(self._explained_unbiased(np.array([r]), rr[:1], seg[:1], cos_inc[:1])[0])
             pb = c.mount.points_body_m(bearing, r_m)
             var = (c.echo_sigma_m * float(cos_inc[0])) ** 2 + c.lines.min_sigma_m**2
             m = Measurement(t, np.zeros(1), np.array([[var]]),
@@ -1599,6 +1595,14 @@ class NavigationPipeline:
         head = xy + np.stack([cy * mx - sy * my, sy * mx + cy * my], axis=-1)
         rr, seg, cos_inc = c.pool.raycast(head, yaw + scan.bearings_rad(c.mount)[idx],
                                           float(np.max(range_m)) + c.echo_range_gate_m)
+        return self._explained_unbiased(range_m, rr, seg, cos_inc)
+
+    def _explained_unbiased(self, range_m: NDArray[np.float64], rr: NDArray[np.float64],
+                            seg: NDArray[np.int64], cos_inc: NDArray[np.float64]
+                            ) -> NDArray[np.float64]:
+        """``range_m`` corrected for incidence where the ray cast ``(rr, seg, cos_inc)`` along
+        its beam explains it (a hit within ``echo_range_gate_m``), as it is elsewhere."""
+        c = self.config
         ok = (seg >= 0) & (np.abs(rr - range_m) <= c.echo_range_gate_m)
         out = range_m.copy()
         out[ok] = incidence_corrected_range_m(range_m[ok], cos_inc[ok], c.echo_normal_bias_m,
