@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from navfilter.core.ekf import EkfEstimator
 from navfilter.core.gating import chi2_gate, mean_chi2_band, nees
@@ -20,6 +20,7 @@ from navfilter.core.measurement import (
     DepthGauge,
     Measurement,
     MeasurementModel,
+    ModelBase,
     WallLine,
 )
 from navfilter.core.motion import ImuDrivenPlanar, ImuMotionNoise, MotionInput
@@ -180,6 +181,63 @@ def test_time_going_backwards_and_bad_inputs_are_refused_and_counted() -> None:
     assert ekf.t_ns == 1_000 * MS
     after = ekf.predict(u, 1_020 * MS)
     assert after.t_ns == 1_020 * MS and ekf.counters["predicts"] == 1
+
+
+@pytest.mark.parametrize("bound", ["max_accel_mps2", "max_rate_rad_s", "max_vz_mps"])
+@pytest.mark.parametrize("value", [math.inf, math.nan, 0.0])
+def test_input_bounds_must_be_finite_and_positive(bound: str, value: float) -> None:
+    with pytest.raises(ValueError, match=bound):
+        EkfEstimator(ImuDrivenPlanar(), start_belief(), **{bound: value})
+
+
+def test_a_handed_out_belief_never_changes_and_is_read_only() -> None:
+    # The filter keeps its arrays writable (cheaper for its kernels) and hands out views.
+    ekf = EkfEstimator(ImuDrivenPlanar(), start_belief())
+    b = ekf.belief
+    x, P = b.x.copy(), b.P.copy()
+    u = MotionInput(np.array([0.1, 0.05]), 0.2)
+    for k in range(1, 6):
+        ekf.predict(u, k * 20 * MS)
+        ekf.update(Measurement(k * 20 * MS, WALLS[0].h(x) + 0.01, np.eye(2) * 1e-4, WALLS[0],
+                               "wall:0", math.inf))
+        assert not (b.x.flags.writeable or ekf.belief.P.flags.writeable)
+    assert not np.array_equal(ekf.belief.x, x)
+    np.testing.assert_array_equal(b.x, x)
+    np.testing.assert_array_equal(b.P, P)
+
+
+class _AxisAngle(ModelBase):
+    """The yaw seen as an axis (a line's direction, ψ and ψ + π alike): its own residual,
+    wrapped to (−π/2, π/2]."""
+
+    _angular = (True,)
+
+    def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(x, dtype=np.float64)[..., [State.YAW]]
+
+    def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        H = np.zeros((1, DIM))
+        H[0, State.YAW] = 1.0
+        return H
+
+    def residual(self, z: ArrayLike, z_hat: ArrayLike) -> NDArray[np.float64]:
+        r = np.subtract(z, z_hat, dtype=np.float64)
+        return np.asarray(math.pi / 2 - np.mod(math.pi / 2 - r, math.pi))
+
+
+def test_a_model_with_its_own_residual_is_updated_with_it() -> None:
+    assert _AxisAngle.wrap_idx is None
+    assert list(WallLine.wrap_idx) == [1] and list(CornerBody.wrap_idx) == []  # type: ignore[arg-type]
+    b = start_belief()
+    ekf = EkfEstimator(ImuDrivenPlanar(), b)
+    model = _AxisAngle()
+    z = np.array([b.yaw_rad + math.pi + 0.02])  # the axis 0.02 rad off: not π + 0.02
+    R = np.array([[math.radians(1.0) ** 2]])
+    rep = ekf.update(Measurement(0, z, R, model, "axis", math.inf))
+    assert rep.accepted and rep.innovation[0] == pytest.approx(0.02, abs=1e-12)
+    x, P = ref_update(model, b.x, b.P, z, R)
+    np.testing.assert_allclose(ekf.belief.x, x, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(ekf.belief.P, P, atol=1e-15, rtol=1e-9)
 
 
 def test_a_five_second_imu_gap_widens_the_belief_and_keeps_it_symmetric_pd() -> None:

@@ -84,11 +84,11 @@ def test_perturb_draws_the_asked_covariance_and_wraps() -> None:
 def test_propagate_cloud_reports_maxima_and_nan() -> None:
     x = np.zeros((4, 9))
     x[1, 3], x[2, 7], x[3, 0] = -2.0, 0.5, 40.0
-    out, m = propagate_cloud(x, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)
+    out, m = propagate_cloud(x, 0.0, 0.0, 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)
     assert out[1, 0] == pytest.approx(-0.2) and out[3, 0] == 40.0
     np.testing.assert_allclose(m, [40.0, 2.0, 0.05, 0.0, 0.5], rtol=1e-15)  # vy = φ₁·(−b_ay)
     x[2, 4] = np.nan
-    assert math.isnan(propagate_cloud(x, np.zeros(2), 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)[1][0])
+    assert math.isnan(propagate_cloud(x, 0.0, 0.0, 0.0, 0.0, 0.1, 1.0, 0.1, 0.005)[1][0])
 
 
 def test_perturb_refuses_mismatched_shapes() -> None:
@@ -107,8 +107,11 @@ def _state() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 def test_ekf_update_is_the_joseph_form_update() -> None:
     x, P, H, R = _state()
-    y = np.array([0.02, -0.01])
-    status, nis, S, x1, P1 = ekf_update(x, P, H, y, R, math.inf, ANG)
+    # z − ẑ with its angle wrapped: ẑ₁ just below +π, z₁ just above −π.
+    z, z_hat = np.array([3.02, -math.pi + 0.01]), np.array([3.0, math.pi - 0.01])
+    y = np.array([0.02, 0.02])
+    status, nis, y1, S, x1, P1 = ekf_update(x, P, H, z, z_hat, np.array([1]), R, math.inf, ANG)
+    np.testing.assert_allclose(y1, y, rtol=0, atol=1e-12)
     S_ref = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S_ref)
     IKH = np.eye(9) - K @ H
@@ -136,7 +139,7 @@ def test_ekf_update_refuses_with_a_status(case: str, status: int) -> None:
         R[1, 1] = -1e-4
     else:
         gate = 0.1
-    got, _, _, x1, P1 = ekf_update(x, P, H, y, R, gate, ANG)
+    got, _, _, _, x1, P1 = ekf_update(x, P, H, y, np.zeros(2), ANG[:0], R, gate, ANG)
     assert got == status
     assert x1 is x and P1 is P  # untouched
 

@@ -68,6 +68,17 @@ def test_analytic_jacobian_matches_central_differences(model: MeasurementModel) 
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: repr(m))
+def test_a_jacobian_is_the_callers_own_array(model: MeasurementModel) -> None:
+    # Constant Jacobians are made once and handed out as copies: writing into one (as
+    # DeskewedWall does) must not change the model.
+    x = random_states(np.random.default_rng(12), 1)[0]
+    H = model.jacobian(x)
+    before = H.copy()
+    H[...] = 7.0
+    np.testing.assert_array_equal(model.jacobian(x), before)
+
+
+@pytest.mark.parametrize("model", MODELS, ids=lambda m: repr(m))
 def test_h_is_vectorised_over_particles(model: MeasurementModel) -> None:
     X = random_states(np.random.default_rng(11), 40)
     Z = model.h(X)

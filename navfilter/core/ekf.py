@@ -19,6 +19,9 @@ gate, inverts ``S`` with ``scipy.linalg.inv`` and deep-copies ``z``, and on thes
 NumPy call costs more than its arithmetic (``bench/navigation.py``'s predict + wall update:
 13 600 → 18 400 steps/s written out in NumPy; then, side by side on a slower phase of the host,
 10 600–14 300 → 29 400–36 800 compiled). P is then symmetrised and the angles re-wrapped.
+The kernel also forms the residual ``z ⊖ h(x)`` of a model with the standard one
+(``ModelBase.wrap_idx``), and the arrays it is given are writable: a read-only argument costs
+numba ~0.5 µs to type, more than most of the arithmetic.
 
 Guards: a step that would leave a non-finite state or a covariance that is not symmetric positive
 definite is undone and counted (``counters["numerical"]``); the estimator never hands out such a
@@ -111,6 +114,10 @@ class EkfEstimator:
         max_rate_rad_s: float = 10.0,
         max_vz_mps: float = 10.0,
     ) -> None:
+        for name, v in (("max_accel_mps2", max_accel_mps2), ("max_rate_rad_s", max_rate_rad_s),
+                        ("max_vz_mps", max_vz_mps)):
+            if not (math.isfinite(v) and v > 0):  # finite: the input check relies on it
+                raise ValueError(f"EkfEstimator {name} must be finite and > 0, got {v!r}")
         self.motion = motion
         self.max_accel_mps2 = max_accel_mps2
         self.max_rate_rad_s = max_rate_rad_s
@@ -120,6 +127,7 @@ class EkfEstimator:
         self._q_dt = math.nan
         self._q_gap = math.nan
         self._q = np.zeros((DIM, DIM))
+        self._q_varies = bool(motion.Q_DEPENDS_ON_STATE)
         self._q_min_eig = 0.0
         self._eig_dt, self._eig_val = math.inf, 0.0
         self._set(belief)
@@ -136,9 +144,12 @@ class EkfEstimator:
     def belief(self) -> Belief:
         """The current belief (validated, immutable)."""
         if self._belief is None:
-            # ekf_accept checked the arrays (finite, wrapped, P exactly symmetric and SPD) and
-            # froze them; nothing writes into them afterwards, so the belief may share them.
-            self._belief = Belief._trusted(self._t_ns, self._kf.x, self._kf.P, copy=False)
+            # ekf_accept checked the arrays (finite, wrapped, P exactly symmetric and SPD);
+            # nothing writes into them afterwards, so the belief may share them, read-only.
+            x, P = self._kf.x.view(), self._kf.P.view()
+            x.setflags(write=False)
+            P.setflags(write=False)
+            self._belief = Belief._trusted(self._t_ns, x, P, copy=False)
         return self._belief
 
     @property
@@ -166,10 +177,7 @@ class EkfEstimator:
         if t_ns <= self._t_ns:
             self._counters["zero_dt" if t_ns == self._t_ns else "time_backwards"] += 1
             return self.belief
-        a = u.accel_body_mps2
-        if not (u.finite and abs(a[0]) <= self.max_accel_mps2 and abs(a[1]) <= self.max_accel_mps2
-                and abs(u.yaw_rate_rad_s) <= self.max_rate_rad_s
-                and abs(u.vz_mps) <= self.max_vz_mps):
+        if not self._usable(u):
             self._counters["bad_input"] += 1
             return self.belief
         dt = (t_ns - self._t_ns) * 1e-9
@@ -177,18 +185,8 @@ class EkfEstimator:
         x0, P0 = kf.x, kf.P
         kf.x_next, kf.F = self.motion.f_and_F(x0, u, dt)
         # A Q that depends on Δt only is reused while Δt repeats (the IMU rate is steady).
-        if dt != self._q_dt or u.unmeasured_s != self._q_gap or self.motion.Q_DEPENDS_ON_STATE:
-            self._q, self._q_dt, self._q_gap = self.motion.Q(x0, u, dt), dt, u.unmeasured_s
-            # λ_min(Q) decides whether the predict needs a Cholesky test (ekf_accept). For a Q
-            # monotone in Δt the value at the shortest step seen bounds every longer step: the
-            # IMU's jittered Δt then costs one eigen-decomposition per new shortest step.
-            if (getattr(self.motion, "Q_MONOTONE_IN_DT", False)
-                    and not self.motion.Q_DEPENDS_ON_STATE):
-                if not dt >= self._eig_dt:
-                    self._eig_dt, self._eig_val = dt, _min_eig(self._q)
-                self._q_min_eig = self._eig_val
-            else:
-                self._q_min_eig = _min_eig(self._q)
+        if dt != self._q_dt or u.unmeasured_s != self._q_gap or self._q_varies:
+            self._refresh_q(x0, u, dt)
         kf.Q = self._q
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is caught by the guard
             kf.predict(u=u)
@@ -202,6 +200,29 @@ class EkfEstimator:
         self._t_ns = t_ns
         self._counters["predicts"] += 1
         return self.belief
+
+    def _usable(self, u: MotionInput) -> bool:
+        """``u`` finite and within the absurd-input bounds (a NaN fails every comparison)."""
+        a = u.accel_body_mps2
+        if a.shape != (2,):
+            return False
+        ax, ay = a.tolist()
+        lim = self.max_accel_mps2
+        return (abs(ax) <= lim and abs(ay) <= lim and abs(u.yaw_rate_rad_s) <= self.max_rate_rad_s
+                and abs(u.vz_mps) <= self.max_vz_mps)
+
+    def _refresh_q(self, x0: NDArray[np.float64], u: MotionInput, dt: float) -> None:
+        """``Q`` for this step and its ``λ_min``, which decides whether the predict needs a
+        Cholesky test (ekf_accept). For a Q monotone in Δt the value at the shortest step seen
+        bounds every longer step: the IMU's jittered Δt then costs one eigen-decomposition per
+        new shortest step."""
+        self._q, self._q_dt, self._q_gap = self.motion.Q(x0, u, dt), dt, u.unmeasured_s
+        if getattr(self.motion, "Q_MONOTONE_IN_DT", False) and not self._q_varies:
+            if not dt >= self._eig_dt:
+                self._eig_dt, self._eig_val = dt, _min_eig(self._q)
+            self._q_min_eig = self._eig_val
+        else:
+            self._q_min_eig = _min_eig(self._q)
 
     # Update ------------------------------------------------------------------------------
 
@@ -221,15 +242,20 @@ class EkfEstimator:
                                 np.full(k, np.nan), np.full((k, k), np.nan), math.nan)
         kf = self._kf
         x0 = kf.x
-        y = model.residual(z, model.h(x0))
-        # The gate, filterpy's update and the guards in one compiled call (module docstring).
-        status, nis, S, x, P = ekf_update(x0, kf.P, np.ascontiguousarray(model.jacobian(x0)), y,
-                                          np.ascontiguousarray(R, dtype=np.float64),
-                                          float(m.gate_chi2), _ANG)
+        z_hat = model.h(x0)
+        z_wrap = getattr(model, "wrap_idx", None)
+        if z_wrap is None:  # a model with its own residual: y formed here, passed as z
+            z, z_hat, z_wrap = model.residual(z, z_hat), np.zeros(k), _NO_WRAP
+        # The residual, the gate, filterpy's update and the guards in one compiled call
+        # (module docstring). Measurement's z and R are read-only: writable copies are
+        # cheaper to pass to the kernel (_install).
+        status, nis, y, S, x, P = ekf_update(
+            x0, kf.P, np.ascontiguousarray(model.jacobian(x0), dtype=np.float64), z.copy(),
+            np.ascontiguousarray(z_hat, dtype=np.float64), z_wrap, R.copy(), m.gate_chi2, _ANG)
         if status:
             counter, reason = _REJECTED[status]
             if status == 1:
-                reason = f"non-finite measurement z={z.tolist()} R={R.tolist()}"
+                reason = f"non-finite measurement z={m.z.tolist()} R={R.tolist()}"
                 y = np.full(k, np.nan)
             elif status == 2:
                 reason = f"R is not symmetric positive definite: {R.tolist()}"
@@ -243,10 +269,10 @@ class EkfEstimator:
     # Guards ------------------------------------------------------------------------------
 
     def _install(self, x: NDArray[np.float64], P: NDArray[np.float64]) -> None:
-        """Make the checked ``x``, ``P`` the filter's state. The belief shares these arrays
-        (read-only): filterpy never writes into kf.x or kf.P, it replaces them."""
-        x.setflags(write=False)
-        P.setflags(write=False)
+        """Make the checked ``x``, ``P`` the filter's state. The belief gets read-only views of
+        them: filterpy never writes into kf.x or kf.P (it replaces them), nor does this class.
+        They stay writable themselves because a compiled kernel is called 0.5 µs faster with a
+        writable array (numba types a read-only one on its slow path)."""
         self._kf.x, self._kf.P = x, P
         self._belief = None
 

@@ -57,14 +57,14 @@ def _step_row(
 
 @njit(cache=True)
 def motion_step(
-    x: NDArray[np.float64], a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
+    x: NDArray[np.float64], ab0: float, ab1: float, yaw_rate: float, vz: float, dt: float,
     decay: float, phi1: float, phi2: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``(f(x), F = ∂f/∂x)`` of one state: ``F`` is the identity plus φ₁ I and e^{−cΔt} I on the
     velocity, ``J a_m = (−a_my, a_mx)`` on the yaw column (times φ₂ for the position, φ₁ for
     the velocity) and ``−φ R(ψ_m)`` on the bias columns."""
     out = np.empty(9)
-    c, s, amx, amy = _step_row(x, out, a_body[0], a_body[1], yaw_rate, vz, dt, decay, phi1, phi2)
+    c, s, amx, amy = _step_row(x, out, ab0, ab1, yaw_rate, vz, dt, decay, phi1, phi2)
     F = np.eye(9)
     F[0, 3] = F[1, 4] = phi1
     F[3, 3] = F[4, 4] = decay
@@ -78,7 +78,7 @@ def motion_step(
 
 @njit(cache=True)
 def propagate_cloud(
-    x: NDArray[np.float64], a_body: NDArray[np.float64], yaw_rate: float, vz: float, dt: float,
+    x: NDArray[np.float64], ab0: float, ab1: float, yaw_rate: float, vz: float, dt: float,
     decay: float, phi1: float, phi2: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``x' = f(x, u, Δt)`` for every row: :meth:`ImuDrivenPlanar.f` (``ψ_m = ψ + ½ψ̇Δt``,
@@ -92,7 +92,6 @@ def propagate_cloud(
     out = np.empty((n, d))
     m = np.zeros(5)
     nan = False
-    ab0, ab1 = a_body[0], a_body[1]
     for i in range(n):
         _step_row(x[i], out[i], ab0, ab1, yaw_rate, vz, dt, decay, phi1, phi2)
         for j in range(d):
@@ -277,36 +276,30 @@ def ekf_accept(x: NDArray[np.float64], P: NDArray[np.float64], wrap_idx: NDArray
     ``1e-9·tr(P')`` the sum is positive definite and the Cholesky test is skipped; ``−inf``
     always tests.
     """
-    n = len(x)
-    xo = x.copy()
-    for i in wrap_idx:
-        xo[i] = _wrap(xo[i])
-    Po = np.empty((n, n))
-    ok = True
-    tr = 0.0
-    for i in range(n):
-        ok &= math.isfinite(xo[i])
-        for j in range(n):
-            v = 0.5 * (P[i, j] + P[j, i])
-            ok &= math.isfinite(v)
-            Po[i, j] = v
-        tr += Po[i, i]
-    if ok and not q_min_eig > 1e-9 * tr:
-        ok = _cholesky_ok(Po)
-    return ok, xo, Po
+    xo, Po = x.copy(), P.copy()
+    return _accept_in_place(xo, Po, wrap_idx, q_min_eig), xo, Po
 
 
 @njit(cache=True)
-def _mm(A: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``A B`` by loops: on these sizes (≤ 9) a BLAS call costs more than the arithmetic."""
-    n, m, p = A.shape[0], A.shape[1], B.shape[1]
-    C = np.zeros((n, p))
+def _accept_in_place(x: NDArray[np.float64], P: NDArray[np.float64], wrap_idx: NDArray[np.int64],
+                     q_min_eig: float) -> bool:
+    """:func:`ekf_accept` in place: ``x``'s angles wrapped, ``P`` symmetrised; the verdict."""
+    n = len(x)
+    for i in wrap_idx:
+        x[i] = _wrap(x[i])
+    ok = True
+    tr = 0.0
     for i in range(n):
-        for q in range(m):
-            a = A[i, q]
-            for j in range(p):
-                C[i, j] += a * B[q, j]
-    return C
+        ok &= math.isfinite(x[i])
+        for j in range(i):
+            v = 0.5 * (P[i, j] + P[j, i])
+            ok &= math.isfinite(v)
+            P[i, j] = P[j, i] = v
+        ok &= math.isfinite(P[i, i])
+        tr += P[i, i]
+    if ok and not q_min_eig > 1e-9 * tr:
+        ok = _cholesky_ok(P)
+    return ok
 
 
 @njit(cache=True)
@@ -336,19 +329,25 @@ def _spd_inverse(S: NDArray[np.float64]) -> tuple[bool, NDArray[np.float64]]:
 @njit(cache=True)
 def ekf_update(
     x: NDArray[np.float64], P: NDArray[np.float64], H: NDArray[np.float64],
-    y: NDArray[np.float64], R: NDArray[np.float64], gate: float, wrap_idx: NDArray[np.int64],
-) -> tuple[int, float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """One gated EKF update on the residual ``y = z ⊖ h(x)`` with ``H = ∂h/∂x`` (k, n)::
+    z: NDArray[np.float64], z_hat: NDArray[np.float64], z_wrap_idx: NDArray[np.int64],
+    R: NDArray[np.float64], gate: float, wrap_idx: NDArray[np.int64],
+) -> tuple[int, float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+           NDArray[np.float64]]:
+    """One gated EKF update of ``z`` predicted as ``ẑ = h(x)`` with ``H = ∂h/∂x`` (k, n)::
 
+        y = z − ẑ (the ``z_wrap_idx`` components wrapped to (−π, π])
         S = H P Hᵀ + R (symmetrised),  NIS = yᵀ S⁻¹ y
         K = P Hᵀ S⁻¹,  x' = x + K y,  P' = (I − KH) P (I − KH)ᵀ + K R Kᵀ   (Joseph form)
 
     then ``P'`` symmetrised and the ``wrap_idx`` angles of ``x'`` wrapped. Returns
-    ``(status, NIS, S, x', P')``: status 0 applied; not applied: 1 ``y`` or ``R`` not finite,
-    2 ``R`` not symmetric (within 1e-9 of its trace) or not positive definite, 3 ``S`` not
-    SPD, 4 NIS above ``gate``, 5 a result not finite or ``P'`` not SPD.
+    ``(status, NIS, y, S, x', P')``: status 0 applied; not applied: 1 ``y`` or ``R`` not
+    finite, 2 ``R`` not symmetric (within 1e-9 of its trace) or not positive definite, 3 ``S``
+    not SPD, 4 NIS above ``gate``, 5 a result not finite or ``P'`` not SPD.
     """
-    k = len(y)
+    k = len(z)
+    y = z - z_hat
+    for i in z_wrap_idx:
+        y[i] = _wrap(y[i])
     S = np.full((k, k), math.nan)
     finite = True
     tr = 0.0
@@ -358,35 +357,68 @@ def ekf_update(
         for j in range(k):
             finite &= math.isfinite(R[i, j])
     if not finite:
-        return 1, math.nan, S, x, P
+        return 1, math.nan, y, S, x, P
     for i in range(k):
         for j in range(i):
             if abs(R[i, j] - R[j, i]) > 1e-9 * tr:
-                return 2, math.nan, S, x, P
+                return 2, math.nan, y, S, x, P
     if not _cholesky_ok(R):
-        return 2, math.nan, S, x, P
-    Ht = H.T.copy()
-    PHt = _mm(P, Ht)
-    S = _mm(H, PHt) + R
-    S = 0.5 * (S + S.T)
+        return 2, math.nan, y, S, x, P
+    n = len(x)
+    PHt = np.zeros((n, k))  # P Hᵀ
+    for i in range(n):
+        for j in range(n):
+            p = P[i, j]
+            for a in range(k):
+                PHt[i, a] += p * H[a, j]
+    S = R.copy()  # H P Hᵀ + R, symmetrised
+    for a in range(k):
+        for i in range(n):
+            h = H[a, i]
+            for b in range(k):
+                S[a, b] += h * PHt[i, b]
+    for a in range(k):
+        for b in range(a):
+            S[a, b] = S[b, a] = 0.5 * (S[a, b] + S[b, a])
     ok, Si = _spd_inverse(S)
     if not ok:
-        return 3, math.nan, S, x, P
-    Siy = _mm(Si, y.reshape(k, 1))
+        return 3, math.nan, y, S, x, P
     nis = 0.0
-    for i in range(k):
-        nis += y[i] * Siy[i, 0]
+    for a in range(k):
+        for b in range(k):
+            nis += y[a] * Si[a, b] * y[b]
     if not math.isfinite(nis):
-        return 3, nis, S, x, P
+        return 3, nis, y, S, x, P
     if nis > gate:
-        return 4, nis, S, x, P
-    K = _mm(PHt, Si)
-    Kt = K.T.copy()
-    A = P - _mm(K, PHt.T.copy())
-    x_new = x + _mm(K, y.reshape(k, 1))[:, 0]
-    P_new = A - _mm(_mm(A, Ht), Kt) + _mm(_mm(K, R), Kt)
-    ok, x_new, P_new = ekf_accept(x_new, P_new, wrap_idx, -math.inf)
-    return (0 if ok else 5), nis, S, x_new, P_new
+        return 4, nis, y, S, x, P
+    K = np.zeros((n, k))  # P Hᵀ S⁻¹
+    for i in range(n):
+        for a in range(k):
+            for b in range(k):
+                K[i, a] += PHt[i, b] * Si[b, a]
+    x_new = x.copy()
+    for i in range(n):
+        for a in range(k):
+            x_new[i] += K[i, a] * y[a]
+    # Joseph form: A = (I − KH) P = P − K (PHᵀ)ᵀ, P' = A − (A Hᵀ) Kᵀ + (K R) Kᵀ.
+    A = P.copy()
+    for i in range(n):
+        for j in range(n):
+            for a in range(k):
+                A[i, j] -= K[i, a] * PHt[j, a]
+    G = np.zeros((n, k))  # K R − A Hᵀ
+    for i in range(n):
+        for a in range(k):
+            for b in range(k):
+                G[i, a] += K[i, b] * R[b, a]
+            for j in range(n):
+                G[i, a] -= A[i, j] * H[a, j]
+    for i in range(n):
+        for j in range(n):
+            for a in range(k):
+                A[i, j] += G[i, a] * K[j, a]
+    ok = _accept_in_place(x_new, A, wrap_idx, -math.inf)
+    return (0 if ok else 5), nis, y, S, x_new, A
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -135,9 +135,22 @@ class MeasurementModel(Protocol):
 
 class ModelBase:
     """Shared ``dim``, ``angular``, residual and log-likelihood of concrete models: a subclass
-    sets ``_angular`` (which components wrap) and implements ``h`` and ``jacobian``."""
+    sets ``_angular`` (which components wrap) and implements ``h`` and ``jacobian``.
+
+    ``wrap_idx``: the indices of the angular components when the residual is this class's
+    ``z − ẑ`` wrapped there (the EKF's compiled update then forms it), ``None`` for a subclass
+    that defines its own residual."""
 
     _angular: tuple[bool, ...] = ()
+    wrap_idx: ClassVar[NDArray[np.int64] | None] = np.zeros(0, dtype=np.int64)
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.residual is ModelBase.residual:
+            cls.wrap_idx = np.array([i for i, a in enumerate(cls._angular) if a], dtype=np.int64)
+            cls.wrap_idx.setflags(write=False)
+        else:
+            cls.wrap_idx = None
 
     @property
     def dim(self) -> int:
@@ -212,6 +225,11 @@ class WallLine(ModelBase):
         # Canonical angle in (−π, π], so equal lines compare equal.
         object.__setattr__(self, "normal_rad", float(_wrap(np.asarray(float(self.normal_rad)))))
         object.__setattr__(self, "distance_m", float(self.distance_m))
+        H = np.zeros((2, DIM))
+        H[0, _X], H[0, _Y] = -math.cos(self.normal_rad), -math.sin(self.normal_rad)
+        H[1, _YAW] = -1.0
+        H.setflags(write=False)
+        object.__setattr__(self, "_H", H)
 
     @staticmethod
     def from_segment(p0: ArrayLike, p1: ArrayLike) -> WallLine:
@@ -242,10 +260,21 @@ class WallLine(ModelBase):
         return np.stack([d, a], axis=-1)
 
     def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        H = np.zeros((2, DIM))
-        H[0, _X], H[0, _Y] = -math.cos(self.normal_rad), -math.sin(self.normal_rad)
-        H[1, _YAW] = -1.0
+        """Constant (the model is linear in the pose): a copy of the one made once."""
+        H: NDArray[np.float64] = self.__dict__["_H"].copy()
         return H
+
+
+def _constant_jacobian(*cols: int) -> NDArray[np.float64]:
+    """``(1, DIM)`` read-only: ones at ``cols``."""
+    H = np.zeros((1, DIM))
+    H[0, list(cols)] = 1.0
+    H.setflags(write=False)
+    return H
+
+
+_H_COMPASS = _constant_jacobian(_YAW, _HDG)
+_H_DEPTH = _constant_jacobian(_Z)
 
 
 @dataclass(frozen=True)
@@ -266,9 +295,8 @@ class CompassHeading(ModelBase):
         return _wrap(x[..., _YAW] + self.map_heading_rad + x[..., _HDG])[..., None]
 
     def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        H = np.zeros((1, DIM))
-        H[0, _YAW] = H[0, _HDG] = 1.0
-        return H
+        """Constant: a copy of the one made once."""
+        return _H_COMPASS.copy()
 
 
 @dataclass(frozen=True)
@@ -282,9 +310,8 @@ class DepthGauge(ModelBase):
         return np.array(x[..., _Z], dtype=np.float64)[..., None]
 
     def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        H = np.zeros((1, DIM))
-        H[0, _Z] = 1.0
-        return H
+        """Constant: a copy of the one made once."""
+        return _H_DEPTH.copy()
 
 
 @dataclass(frozen=True, eq=False)

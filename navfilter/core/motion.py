@@ -197,6 +197,14 @@ class ImuDrivenPlanar:
 
     def __init__(self, noise: ImuMotionNoise | None = None) -> None:
         self.noise = noise if noise is not None else ImuMotionNoise()
+        self._phis_key, self._phis_val = (math.nan, math.nan), (math.nan, math.nan, math.nan)
+
+    def _step_phis(self, dt_s: float) -> tuple[float, float, float]:
+        """:func:`_phis` of the damping, kept while ``Δt`` repeats (the IMU rate is steady)."""
+        key = (dt_s, self.noise.damping_per_s)
+        if key != self._phis_key:
+            self._phis_key, self._phis_val = key, _phis(key[1], dt_s)
+        return self._phis_val
 
     def f(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
         """Propagate ``x`` (``(DIM,)`` or particles ``(N, DIM)``) by ``dt_s`` under ``u``.
@@ -212,17 +220,19 @@ class ImuDrivenPlanar:
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``f`` of particles ``(N, DIM)`` in one compiled pass, with the cloud's maxima
         (:func:`navfilter.core.kernels.propagate_cloud`)."""
-        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
-        return propagate_cloud(np.ascontiguousarray(x, dtype=np.float64), u.accel_body_mps2,
-                               u.yaw_rate_rad_s, u.vz_mps, float(dt_s), decay, phi1, phi2)
+        decay, phi1, phi2 = self._step_phis(dt_s)
+        ax, ay = u.accel_body_mps2.tolist()
+        return propagate_cloud(np.ascontiguousarray(x, dtype=np.float64), ax, ay, u.yaw_rate_rad_s,
+                               u.vz_mps, float(dt_s), decay, phi1, phi2)
 
     def f_and_F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(f(x), ∂f/∂x)`` of one state ``(DIM,)`` in one compiled pass (the EKF's predict;
         :func:`navfilter.core.kernels.motion_step`)."""
-        decay, phi1, phi2 = _phis(self.noise.damping_per_s, dt_s)
-        return motion_step(np.ascontiguousarray(x, dtype=np.float64), u.accel_body_mps2,
-                           u.yaw_rate_rad_s, u.vz_mps, float(dt_s), decay, phi1, phi2)
+        decay, phi1, phi2 = self._step_phis(dt_s)
+        ax, ay = u.accel_body_mps2.tolist()
+        return motion_step(np.ascontiguousarray(x, dtype=np.float64), ax, ay, u.yaw_rate_rad_s,
+                           u.vz_mps, float(dt_s), decay, phi1, phi2)
 
     def F(self, x: NDArray[np.float64], u: MotionInput, dt_s: float) -> NDArray[np.float64]:
         """Analytic Jacobian ``∂f/∂x`` at ``x`` (``(DIM,)``), shape ``(DIM, DIM)``."""
