@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from navfilter.core.kernels import (
+    _cos_sin,
     ekf_accept,
     ekf_update,
     gaussian_log_density,
@@ -50,6 +51,19 @@ def test_weighted_mean_cov_matches_numpy_across_the_angle_cut(yaw_sigma: float) 
     if yaw_sigma < 1.0:
         assert cov[2, 2] == pytest.approx(yaw_sigma**2, rel=0.1)  # the wrapped spread, not 2π's
     np.testing.assert_allclose(mean_pose(x, w), mean[:3], atol=1e-12)
+
+
+@pytest.mark.parametrize("yaw_sigma", [0.05, 0.2, 2.0])
+def test_cos_sin_match_libm_across_the_angle_cut(yaw_sigma: float) -> None:
+    """The propagation's headings: narrow and wider (the series path, by rotation about the
+    first), spread over the circle (libm)."""
+    rng = np.random.default_rng(2)
+    a = wrap_angle(math.pi + rng.normal(0.0, yaw_sigma, 5000))
+    c, s = _cos_sin(a)
+    # Across the cut d = a − r ∓ 2π carries 2π's rounding, 2.4e-16, once or twice.
+    np.testing.assert_allclose(c, np.cos(a), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(s, np.sin(a), rtol=0, atol=1e-15)
+    assert _cos_sin(np.zeros(0))[0].shape == (0,)
 
 
 def test_gaussian_log_density_matches_numpy_across_the_angle_cut() -> None:
