@@ -245,7 +245,8 @@ class EkfEstimator:
         z_hat = model.h(x0)
         z_wrap = getattr(model, "wrap_idx", None)
         if z_wrap is None:  # a model with its own residual: y formed here, passed as z
-            z, z_hat, z_wrap = model.residual(z, z_hat), np.zeros(k), _NO_WRAP
+            z = np.asarray(model.residual(z, z_hat), dtype=np.float64)
+            z_hat, z_wrap = np.zeros(k), _NO_WRAP
         # The residual, the gate, filterpy's update and the guards in one compiled call
         # (module docstring). Measurement's z and R are read-only: writable copies are
         # cheaper to pass to the kernel (_install).
