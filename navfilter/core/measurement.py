@@ -189,9 +189,10 @@ class CornerBody(ModelBase):
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
         mx, my = self.map_xy_m
-        if x.ndim == 1:
-            c1, s1 = math.cos(float(x[_YAW])), math.sin(float(x[_YAW]))
-            dx1, dy1 = float(mx) - float(x[_X]), float(my) - float(x[_Y])
+        if x.ndim == 1:  # the EKF's: Python floats (one tolist) beat NumPy scalars here
+            v = x.tolist()
+            c1, s1 = math.cos(v[_YAW]), math.sin(v[_YAW])
+            dx1, dy1 = mx - v[_X], my - v[_Y]
             return np.array([c1 * dx1 + s1 * dy1, -s1 * dx1 + c1 * dy1])
         c, s = np.cos(x[..., _YAW]), np.sin(x[..., _YAW])
         dx = mx - x[..., _X]
@@ -225,10 +226,12 @@ class WallLine(ModelBase):
         # Canonical angle in (−π, π], so equal lines compare equal.
         object.__setattr__(self, "normal_rad", float(_wrap(np.asarray(float(self.normal_rad)))))
         object.__setattr__(self, "distance_m", float(self.distance_m))
+        n = (math.cos(self.normal_rad), math.sin(self.normal_rad))
         H = np.zeros((2, DIM))
-        H[0, _X], H[0, _Y] = -math.cos(self.normal_rad), -math.sin(self.normal_rad)
+        H[0, _X], H[0, _Y] = -n[0], -n[1]
         H[1, _YAW] = -1.0
         H.setflags(write=False)
+        object.__setattr__(self, "_n", n)  # made once: h and jacobian reuse them
         object.__setattr__(self, "_H", H)
 
     @staticmethod
@@ -250,10 +253,11 @@ class WallLine(ModelBase):
 
     def h(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         x = np.asarray(x, dtype=np.float64)
-        nx, ny = math.cos(self.normal_rad), math.sin(self.normal_rad)
-        if x.ndim == 1:
-            a1 = self.normal_rad - float(x[_YAW])
-            return np.array([self.distance_m - nx * float(x[_X]) - ny * float(x[_Y]),
+        nx, ny = self.__dict__["_n"]
+        if x.ndim == 1:  # the EKF's: Python floats (one tolist) beat NumPy scalars here
+            v = x.tolist()
+            a1 = self.normal_rad - v[_YAW]
+            return np.array([self.distance_m - nx * v[_X] - ny * v[_Y],
                              _TWO_PI_HALF - (_TWO_PI_HALF - a1) % _TWO_PI])
         d = self.distance_m - nx * x[..., _X] - ny * x[..., _Y]
         a = _wrap(self.normal_rad - x[..., _YAW])
