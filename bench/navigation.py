@@ -30,10 +30,13 @@ the default until the relinearised de-skew: it keeps the dead-reckoned velocity)
 per-beam echoes of 20-grad sectors, weighed by the tracking likelihood once its cloud is calm
 (:mod:`navfilter.core.pf`, "Tracking likelihood").
 
-Then the speeds: EKF predict+update steps per second, particle-filter update time at 2 000 and
+The speeds: EKF predict+update steps per second, particle-filter update time at 2 000 and
 10 000 particles (with either field), and the whole pipeline on the simulated lawnmower with
-5 000 particles as a multiple of real time: as the Monte Carlo's workers ran it (they share the
-cores and caches) and alone in this process afterwards (lawnmower seed 0, median of 3).
+5 000 particles as a multiple of real time, alone in this process (lawnmower seed 0, median of
+3) and as the Monte Carlo's workers ran it (they share the cores and caches). The ones alone are
+measured first, before the Monte Carlo: after minutes of both cores saturated this shared host
+runs slower for a while (the same EKF pipeline alone measured 106× at the end of one run of
+this bench and 59× at the end of the next), which would measure the host, not the code.
 
     .venv/bin/python bench/navigation.py --seeds 20 --workers 2
     .venv/bin/python bench/navigation.py --seeds 2 --scenarios static lawnmower   # quick look
@@ -390,6 +393,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="steady-state figures from this time on (s)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
+    speeds_alone(args.duration_s)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     jobs = [(name, seed, args.duration_s) for name in args.scenarios for seed in seeds]
     results: dict[str, dict[str, list[FilterRun]]] = {n: {f: [] for f in FILTERS}
@@ -404,14 +408,6 @@ def main(argv: list[str] | None = None) -> None:
         for f in FILTERS:
             summarise(name, f, results[name][f], args.steady_s)
     print()
-    rates = sorted(ekf_steps_per_s() for _ in range(5))
-    print(f"EKF predict+update steps/s: {statistics.median(rates):,.0f} (median of 5 runs of "
-          f"20 000; {rates[0]:,.0f}–{rates[-1]:,.0f})")
-    for n in (2000, 10000):
-        up, pr = pf_update_ms(n)
-        up_acq, _ = pf_update_ms(n, tracking=False)
-        print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms (tracking field; "
-              f"acquisition field {up_acq:.2f} ms), predict {pr:.2f} ms")
     if "lawnmower" in results:
         pf_runs = results["lawnmower"]["PF"]
         rt = statistics.mean(r.runtime_s for r in pf_runs)
@@ -420,19 +416,31 @@ def main(argv: list[str] | None = None) -> None:
         print(f"whole pipeline, lawnmower, in the Monte Carlo's {args.workers} worker(s): PF 5000 "
               f"particles {dur / rt:.0f}× real time ({rt:.2f} s per {dur:.0f} s run); EKF "
               f"{dur / rt_ekf:.0f}×")
-        # Alone: the workers share the machine's cores (and caches) with each other.
-        run = simulate_run("lawnmower", 0, duration_s=args.duration_s)
-        for label, make in (("PF 5000 particles", pf_pipeline), ("EKF", ekf_pipeline)):
-            walls = []
-            for _ in range(3):
-                pl = make(run)
-                t0 = time.perf_counter()
-                pl.run(run.events)
-                walls.append(time.perf_counter() - t0)
-            wall = statistics.median(walls)
-            print(f"whole pipeline, lawnmower seed 0, alone (median of 3): {label} "
-                  f"{(run.t1_ns - run.t0_ns) / NS / wall:.1f}× real time ({wall:.2f} s)")
     print(f"total {time.perf_counter() - t_start:.0f} s")
+
+
+def speeds_alone(duration_s: float | None) -> None:
+    """Print the speeds measured in this process alone (module docstring), before the Monte
+    Carlo."""
+    rates = sorted(ekf_steps_per_s() for _ in range(5))
+    print(f"EKF predict+update steps/s: {statistics.median(rates):,.0f} (median of 5 runs of "
+          f"20 000; {rates[0]:,.0f}–{rates[-1]:,.0f})")
+    for n in (2000, 10000):
+        up, pr = pf_update_ms(n)
+        up_acq, _ = pf_update_ms(n, tracking=False)
+        print(f"PF {n:6d} particles: update_echoes (60 points) {up:.2f} ms (tracking field; "
+              f"acquisition field {up_acq:.2f} ms), predict {pr:.2f} ms")
+    run = simulate_run("lawnmower", 0, duration_s=duration_s)
+    for label, make in (("PF 5000 particles", pf_pipeline), ("EKF", ekf_pipeline)):
+        walls = []
+        for _ in range(3):
+            pl = make(run)
+            t0 = time.perf_counter()
+            pl.run(run.events)
+            walls.append(time.perf_counter() - t0)
+        wall = statistics.median(walls)
+        print(f"whole pipeline, lawnmower seed 0, alone (median of 3): {label} "
+              f"{(run.t1_ns - run.t0_ns) / NS / wall:.1f}× real time ({wall:.2f} s)", flush=True)
 
 
 if __name__ == "__main__":
