@@ -133,6 +133,21 @@ def test_log_likelihood_floor_outside_grid_and_bad_values(l_field: LikelihoodFie
     assert np.all(l_field.log_likelihood(np.zeros((0, 2)), np.zeros((3, 3))) == 0)
 
 
+def test_log_density_at_is_numpys_bilinear_bit_for_bit(l_field: LikelihoodField) -> None:
+    # The compiled lookup (the recovery statistic's) against the NumPy interpolation it replaced,
+    # on and off the grid, at its edges, and for NaN.
+    rng = np.random.default_rng(7)
+    lo = np.asarray(l_field.origin_m)
+    hi = lo + l_field.resolution_m * (np.asarray(l_field.shape) - 1)
+    p = rng.uniform(lo - 1.0, hi + 1.0, (3000, 2))
+    p[:4] = [lo, hi, [np.nan, 1.0], [hi[0], lo[1]]]
+    v, ok = l_field._bilinear(l_field.log_density, p)
+    ref = np.where(ok, v, l_field.log_floor)
+    got = l_field.log_density_at(p.reshape(30, 100, 2))
+    assert got.shape == (30, 100) and 0 < np.count_nonzero(~ok) < 3000
+    np.testing.assert_array_equal(got.ravel(), ref)
+
+
 def test_tempering_divides_and_nearest_is_close(l_field: LikelihoodField) -> None:
     rng = np.random.default_rng(3)
     pts = echoes(L_POOL, np.array([2.0, 3.0, -1.0]), 80, rng)

@@ -18,8 +18,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 __all__ = [
-    "ekf_accept", "ekf_update", "field_log_density_sum", "gaussian_log_density", "mean_pose",
-    "motion_step", "perturb", "propagate_cloud", "weighted_mean_cov",
+    "bilinear_at", "ekf_accept", "ekf_update", "field_log_density_sum", "gaussian_log_density",
+    "mean_pose", "motion_step", "perturb", "propagate_cloud", "weighted_mean_cov",
 ]
 
 
@@ -288,6 +288,27 @@ def field_log_density_sum(
                 total += (patches[k, 0] + patches[k, 1] * fy + patches[k, 2] * fx
                           + patches[k, 3] * (fx * fy))
         out[i] = total
+    return out
+
+
+@njit(cache=True)
+def bilinear_at(grid: NDArray[np.float64], ox: float, oy: float, h: float, outside: float,
+                px: NDArray[np.float64], py: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Bilinear interpolation of ``grid`` (nodes at ``(ox + i h, oy + j h)``) at the points
+    ``(px, py)``; ``outside`` off the grid (or for NaN). The arithmetic, in its order, of
+    ``LikelihoodField._bilinear`` in NumPy: the same values, without its temporaries."""
+    nx, ny = grid.shape
+    out = np.empty(len(px))
+    for k in range(len(px)):
+        gx = (px[k] - ox) / h
+        gy = (py[k] - oy) / h
+        if not (gx >= 0 and gx <= nx - 1 and gy >= 0 and gy <= ny - 1):
+            out[k] = outside
+            continue
+        i, j = min(int(gx), nx - 2), min(int(gy), ny - 2)
+        fx, fy = gx - i, gy - j
+        out[k] = (1 - fx) * ((1 - fy) * grid[i, j] + fy * grid[i, j + 1]) + fx * (
+            (1 - fy) * grid[i + 1, j] + fy * grid[i + 1, j + 1])
     return out
 
 

@@ -71,7 +71,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from navfilter.core.kernels import field_log_density_sum
+from navfilter.core.kernels import bilinear_at, field_log_density_sum
 from sonar.poolmap import PoolMap
 
 Interpolation = Literal["bilinear", "nearest"]
@@ -295,9 +295,12 @@ class LikelihoodField:
 
     def log_density_at(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
         """Grid log-density at map points ``(..., 2)`` (the floor outside the grid)."""
-        p = np.asarray(points_map_m, dtype=np.float64)
-        v, ok = self._bilinear(self.log_density, p.reshape(-1, 2))
-        return np.where(ok, v, self.log_floor).reshape(p.shape[:-1])
+        p = np.asarray(points_map_m, dtype=np.float64).reshape(-1, 2)
+        shape = np.shape(points_map_m)[:-1]
+        h = self.resolution_m
+        v = bilinear_at(self.log_density, float(self.origin_m[0]), float(self.origin_m[1]), h,
+                        self.log_floor, np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]))
+        return v.reshape(shape)
 
     def _bilinear(
         self, grid: NDArray[np.float64], p: NDArray[np.float64]
