@@ -295,12 +295,12 @@ class LikelihoodField:
 
     def log_density_at(self, points_map_m: ArrayLike) -> NDArray[np.float64]:
         """Grid log-density at map points ``(..., 2)`` (the floor outside the grid)."""
-        p = np.asarray(points_map_m, dtype=np.float64).reshape(-1, 2)
-        shape = np.shape(points_map_m)[:-1]
-        h = self.resolution_m
-        v = bilinear_at(self.log_density, float(self.origin_m[0]), float(self.origin_m[1]), h,
-                        self.log_floor, np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]))
-        return v.reshape(shape)
+        q = np.asarray(points_map_m, dtype=np.float64)
+        p = q.reshape(-1, 2)
+        v = bilinear_at(self.log_density, float(self.origin_m[0]), float(self.origin_m[1]),
+                        self.resolution_m, self.log_floor, np.ascontiguousarray(p[:, 0]),
+                        np.ascontiguousarray(p[:, 1]))
+        return v.reshape(q.shape[:-1])
 
     def _bilinear(
         self, grid: NDArray[np.float64], p: NDArray[np.float64]
