@@ -132,6 +132,25 @@ _C1, _C2, _C3, _C4 = 1 / 2, 1 / 12, 1 / 30, 1 / 56
 _C5, _C6, _C7, _C8 = 1 / 90, 1 / 132, 1 / 182, 1 / 240
 
 
+@njit(inline="always")
+def _sin_cos_series(d: float) -> tuple[float, float]:
+    """``(sin d / d, cos d)`` from their series (above), for ``|d| ≤ π/4``: the caller
+    multiplies by ``d`` where its sum wants it. Inlined into the caller before compilation, so
+    that it vectorises there under the caller's floating-point flags."""
+    d2 = d * d
+    return ((1.0 - d2 * _S1 * (1.0 - d2 * _S2 * (1.0 - d2 * _S3 * (1.0 - d2 * _S4 * (
+        1.0 - d2 * _S5 * (1.0 - d2 * _S6 * (1.0 - d2 * _S7))))))),
+            1.0 - d2 * _C1 * (1.0 - d2 * _C2 * (1.0 - d2 * _C3 * (1.0 - d2 * _C4 * (
+                1.0 - d2 * _C5 * (1.0 - d2 * _C6 * (1.0 - d2 * _C7 * (1.0 - d2 * _C8))))))))
+
+
+@njit(inline="always")
+def _wrapped_offset(a: float, r: float) -> float:
+    """``a ⊖ r`` in [−π, π] by ``d − 2π rint(d / 2π)``: branch-free, so loops over it vectorise."""
+    d = a - r
+    return d - _TWO_PI * np.rint(d * _INV_TWO_PI)
+
+
 @njit(cache=True)
 def _cos_sin(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``(cos a, sin a)`` elementwise. By rotation about the first element ``r``:
@@ -146,8 +165,7 @@ def _cos_sin(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.fl
     r = a[0]
     d_max = 0.0
     for i in range(n):  # d into s, for now
-        d = a[i] - r
-        s[i] = d - _TWO_PI * np.rint(d * _INV_TWO_PI)
+        s[i] = _wrapped_offset(a[i], r)
         d_max = max(d_max, abs(s[i]))
     if not d_max <= 0.25 * math.pi:
         for i in range(n):
@@ -156,11 +174,8 @@ def _cos_sin(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.fl
     cr, sr = math.cos(r), math.sin(r)
     for i in range(n):
         d = s[i]
-        d2 = d * d
-        sd = d * (1.0 - d2 * _S1 * (1.0 - d2 * _S2 * (1.0 - d2 * _S3 * (1.0 - d2 * _S4 * (
-            1.0 - d2 * _S5 * (1.0 - d2 * _S6 * (1.0 - d2 * _S7)))))))
-        cd = 1.0 - d2 * _C1 * (1.0 - d2 * _C2 * (1.0 - d2 * _C3 * (1.0 - d2 * _C4 * (
-            1.0 - d2 * _C5 * (1.0 - d2 * _C6 * (1.0 - d2 * _C7 * (1.0 - d2 * _C8)))))))
+        sinc, cd = _sin_cos_series(d)
+        sd = d * sinc
         c[i] = cr * cd - sr * sd
         s[i] = sr * cd + cr * sd
     return c, s
@@ -178,13 +193,10 @@ def _circular_mean(x: NDArray[np.float64], j: int, w: NDArray[np.float64]) -> fl
     r = x[0, j]
     s = c = d_max = 0.0
     for i in range(n):
-        d = x[i, j] - r
-        d = d - _TWO_PI * np.rint(d * _INV_TWO_PI)
-        d2 = d * d
-        s += w[i] * d * (1.0 - d2 * _S1 * (1.0 - d2 * _S2 * (1.0 - d2 * _S3 * (1.0 - d2 * _S4 * (
-            1.0 - d2 * _S5 * (1.0 - d2 * _S6 * (1.0 - d2 * _S7)))))))
-        c += w[i] * (1.0 - d2 * _C1 * (1.0 - d2 * _C2 * (1.0 - d2 * _C3 * (1.0 - d2 * _C4 * (
-            1.0 - d2 * _C5 * (1.0 - d2 * _C6 * (1.0 - d2 * _C7 * (1.0 - d2 * _C8))))))))
+        d = _wrapped_offset(x[i, j], r)
+        sinc, cd = _sin_cos_series(d)
+        s += w[i] * d * sinc
+        c += w[i] * cd
         d_max = max(d_max, abs(d))
     if d_max <= 0.25 * math.pi:
         return _wrap(r + math.atan2(s, c))
